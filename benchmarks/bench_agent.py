@@ -9,13 +9,12 @@ as sac_train (traced count: a while loop) and as a lax.scan of sac_update (stati
 from __future__ import annotations
 
 import json
-import statistics
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 
+from benchmarks import timed
 from gmbcd_jax.agents.sac import SACConfig, sac_init, sac_train, sac_update
 from gmbcd_jax.buffers import RingBuffer, Transition, buffer_sample
 from gmbcd_jax.models.ensemble import EnsembleConfig, ensemble_init
@@ -33,16 +32,6 @@ PRESETS = {
                  repeats=2, variants=VARIANTS[::3]),
 }
 OBS_DIM, ACT_DIM = 17, 6
-
-
-def _median_s(fn, *args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))  # compile and warm up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def _random_buffer(key, capacity: int) -> RingBuffer:
@@ -78,9 +67,9 @@ def _bench_rollouts(p: dict, out: dict) -> None:
             cfg.validate()
         with jax.default_matmul_precision(precision):
             fn = jax.jit(lambda m, pp, d, k: m2ac_rollout(ens, m2ac, sac, m, pp, d, k))
-            s = _median_s(fn, model, policy, data, keys[3], repeats=p["repeats"])
+            s = timed(fn, model, policy, data, keys[3], max_s=float("inf"), repeats=p["repeats"])
             x = a.astype(jnp.bfloat16) if model_dtype == "bfloat16" else a
-            mm = _median_s(jax.jit(lambda x: x @ x), x, repeats=p["repeats"])
+            mm = timed(jax.jit(lambda x: x @ x), x, max_s=float("inf"), repeats=p["repeats"])
         out[f"rollout_ms_{name}"] = 1e3 * s
         out[f"rollout_tflops_{name}"] = flops / s / 1e12
         out[f"matmul{n}_tflops_{name}"] = 2 * n ** 3 / mm / 1e12
@@ -111,7 +100,7 @@ def _bench_sac(p: dict, out: dict) -> None:
             args = jax.tree.map(lambda x: x[0], args)
         for name, fn in (("train", train), ("scan", scan)):
             fn = jax.jit(fn if seeds == 1 else jax.vmap(fn))
-            s = _median_s(fn, *args, repeats=max(1, p["repeats"] // 2))
+            s = timed(fn, *args, max_s=float("inf"), repeats=max(1, p["repeats"] // 2))
             out[f"sac_{name}_us_per_update_{seeds}seed"] = 1e6 * s / n
 
 

@@ -8,12 +8,11 @@ twin Q, targets, Adam moments).
 from __future__ import annotations
 
 import json
-import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 
+from benchmarks import timed
 from gmbcd_jax.buffers import Transition
 from gmbcd_jax.detection import (CusumConfig, detect_step, library_init, record_transition,
                                  slot_init)
@@ -47,16 +46,6 @@ def _stream(key, ens_cfg: EnsembleConfig, n: int) -> Transition:
                       next_obs=obs + 0.1 * jax.random.normal(k4, (n, ens_cfg.obs_dim)))
 
 
-def _timed(fn, *args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))  # compile + warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def run(preset: str = "thesis") -> dict:
     p = PRESETS[preset]
     ens_cfg = EnsembleConfig(n_members=p["n_members"], hidden=p["hidden"])
@@ -87,7 +76,7 @@ def run(preset: str = "thesis") -> dict:
         for record in (False, True):
             fn = jax.jit(jax.vmap(scan(record)))
             name = "detect_and_record" if record else "detect_step"
-            seconds = _timed(fn, libs, streams, repeats=p["repeats"])
+            seconds = timed(fn, libs, streams, max_s=float("inf"), repeats=p["repeats"])
             out[f"{name}_us_seeds{seeds}"] = 1e6 * seconds / p["steps"]
         switches = float(fn(libs, streams)[1].mean())
         out[f"switches_per_1000_seeds{seeds}"] = switches * 1000 / p["steps"]

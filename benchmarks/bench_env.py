@@ -365,14 +365,13 @@ def run(preset: str = "thesis", study_on: bool | None = None, budget_s: float | 
 
 def markdown(result: dict) -> str:
     """The study as a markdown table (docs/ENV_SOLVER.md)."""
-    rows, lat = result["study"]["rows"], result.get("solver_latency_us", {})
     cols = ("nonfinite_rollouts", "step1_err_max", "step1_err_p99", "step1_share_exact",
             "state_err_mean", "steps_to_0.01_median", "return_rel_err_mean", "mean_return_bias")
-    lines = ["| setting | CPU us/step | " + " | ".join(cols) + " |", "|---" * (len(cols) + 2) + "|"]
-    for name, r in rows.items():
+    lines = ["| setting | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for name, r in result["study"]["rows"].items():
         f = lambda k: "-" if k not in r else (f"{r[k]:.3g}" if isinstance(r[k], float) else str(r[k]))
         cells = ["skipped"] * len(cols) if "skipped" in r else [f(k) for k in cols]
-        lines.append(f"| {name} | {f'{lat[name]:.0f}' if name in lat else '-'} | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import optax
 
 from gmbcd_jax.buffers import Transition
-from gmbcd_jax.models.ensemble import EnsembleConfig, ensemble_init, model_inputs, model_targets
+from gmbcd_jax.models.ensemble import EnsembleConfig, ensemble_init, model_inputs
 from gmbcd_jax.models.training import FitConfig, ensemble_loss, make_fit
 
 PRESETS = {

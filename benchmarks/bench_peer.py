@@ -22,8 +22,8 @@ from gmbcd_jax.envs.schedules import builtin
 from gmbcd_jax.trainer.runner import BatchRun
 
 PRESETS = {
-    "thesis": dict(config_preset="thesis", learning_starts=1000, measure_steps=300,
-                   gradient_steps=20, batch_size=256, hidden=(256, 256), sac_episodes=2),
+    "thesis": dict(config_preset="thesis", learning_starts=1000, measure_steps=200,
+                   gradient_steps=20, batch_size=256, hidden=(256, 256), sac_episodes=1),
     "tiny": dict(config_preset="tiny", learning_starts=100, measure_steps=20, gradient_steps=20,
                  batch_size=32, hidden=(16, 16), sac_episodes=1),
 }

@@ -264,9 +264,9 @@ def _probes(cfg, out, chunk, state, params, deadline, calibration, log) -> None:
 
 def run(preset: str = "thesis", seeds=None, steps: int | None = None, budget_s: float | None = None,
         algorithm: str | None = None, log=print, on_seed=None) -> dict:
-    """Every seed count in turn: the first (the base) gets twice the share of each later one of
-    what is left of the budget; a later one is skipped when what is left cannot pay its
-    compile and phase B (estimated from the base). `on_seed(result so far)` after each."""
+    """Every seed count in turn, sharing what is left of the budget with weights 2, 2, 1, 1...
+    (the base and the next first); a later one is skipped when its share cannot pay a compile
+    and two episodes as long as the base's. `on_seed(result so far)` after each."""
     p = PRESETS[preset]
     cfg = config(preset, algorithm)
     seeds = tuple(seeds or p["seeds"])
@@ -278,11 +278,11 @@ def run(preset: str = "thesis", seeds=None, steps: int | None = None, budget_s: 
            **{k: {} for k in SEED_KEYS}}
     base = None
     for i, s in enumerate(seeds):
-        weights = [2 if base is None and j == i else 1 for j in range(i, len(seeds))]
+        weights = [2 if j < 2 else 1 for j in range(i, len(seeds))]
         share = Deadline(deadline.left() * weights[0] / sum(weights))
         key = str(s)
         if base is not None:
-            need = 1.2 * base["figures"]["compile_s"] + 4 * base["figures"]["phase_b"]["s"]
+            need = base["figures"]["compile_s"] + 2 * base["figures"]["phase_b"]["s"]
             if share.left() < need:
                 out["by_seeds"][key] = {"skipped": f"~{need:.0f}s needed, {share.left():.0f}s left"}
                 log(f"[bench_trainer] seeds={s} skipped: {out['by_seeds'][key]['skipped']}")

@@ -1,16 +1,17 @@
 """`python -m benchmarks.run` (`make bench`): every benchmark in one process, a table, a JSON file.
 
-Parts, in this order: env (step latency, solver settings), trainer (full runs for 1, 8, 32 seeds;
-early, so that its peak memory is its own), detection, agent (rollouts, SAC), models (fits),
-peer (SB3 SAC beside the project's sac). The thesis preset fits one 10-minute device call
-(--total-budget, 540 s): each part gets its budget plus what the parts before it left unused,
-less what they overran; the harness's own parts (env, trainer) stop measuring when theirs is
-spent, the others are interrupted (SIGALRM) GRACE_S past it, and a part without time left is
-skipped. The component parts run reduced presets (`--components floors`: the figures that the
-floor sum needs) unless `--components full`. A part that fails is recorded and the next one
-runs. The JSON is rewritten after every part (and trainer seed count) to --out and, when the
-variable OUT is set, to $OUT/latest.json; a later run with the same preset and device merges its
-parts into the same file (--fresh starts anew), so the parts can be spread over several calls.
+Parts, in this order (by priority): env (step latency, solver settings), trainer (full runs for
+1, 8, 32 seeds; early, so that its peak memory is its own), peer (SB3 SAC beside the project's
+sac), agent (rollouts, SAC), detection (CUSUM), models (fits). The thesis preset fits one
+10-minute device call (--total-budget, 540 s): each part gets its budget while the total lasts,
+plus what is left over beyond the later parts' budgets; the harness's own parts (env, trainer)
+stop measuring when theirs is spent, the others are interrupted (SIGALRM) GRACE_S past it, and
+a part without time left is skipped. The component parts run reduced presets (`--components
+floors`: the figures that the floor sum needs) unless `--components full`. A part that fails is
+recorded and the next one runs. The JSON is rewritten after every part (and trainer seed count)
+to --out and, when the variable OUT is set, to $OUT/latest.json; a later run with the same
+preset and device merges its parts into the same file (--fresh starts anew), so the parts can
+be spread over several calls.
 """
 from __future__ import annotations
 
@@ -29,16 +30,17 @@ import jax
 
 from benchmarks import Deadline, bench_env, bench_trainer
 
-PARTS = ("env", "trainer", "detection", "agent", "models", "peer")
+PARTS = ("env", "trainer", "peer", "agent", "detection", "models")  # by priority
 BUDGET_S = {  # per part; the trainer's is shared by its seed counts
-    "thesis": {"env": 70, "trainer": 260, "detection": 40, "agent": 40, "models": 60, "peer": 70},
-    "tiny": {"env": 120, "trainer": 240, "detection": 60, "agent": 60, "models": 60, "peer": 150},
+    "thesis": {"env": 60, "trainer": 290, "peer": 60, "agent": 35, "detection": 35, "models": 60},
+    "tiny": {"env": 120, "trainer": 240, "peer": 150, "agent": 60, "detection": 60, "models": 60},
 }
 TOTAL_S = {"thesis": 540.0, "tiny": None}
 GRACE_S = 30  # how long past its budget a part that cannot stop by itself is let run
 # --components floors: the other parts' thesis presets cut to the figures the floor sum needs
-FLOORS = {"models": lambda p: dict(p, batches=(), layouts=()),
-          "agent": lambda p: dict(p, variants=p["variants"][:1])}
+FLOORS = {"models": lambda p: dict(p, batches=(), layouts=(), repeats=1),
+          "agent": lambda p: dict(p, variants=p["variants"][:1], repeats=3),
+          "detection": lambda p: dict(p, repeats=2)}
 TARGETS = {"run_60k_s_1": 300, "run_60k_s_8": 480, "compile_s": 90, "floor_ratio": 2.0}
 
 
@@ -156,11 +158,14 @@ def table(res: dict) -> str:
     f = lambda v, fmt="{:.1f}": "-" if v is None else (fmt.format(v) if isinstance(v, (int, float)) else str(v))
     by = lambda d, fmt="{:.1f}": "  ".join(f"{k}: {f(v, fmt)}" for k, v in (d or {}).items()) or "-"
     rec = res.get("env_solver_recommended") or {}
+    env = res["parts"].get("env") if isinstance(res["parts"].get("env"), dict) else {}
     peer = res.get("peer") or {}
     sps = {k: "/".join(f(v.get(ph), "{:.0f}") for ph in ("phase_a", "phase_b"))
            for k, v in (res.get("steps_per_s") or {}).items()}
     rows = [("device", res["device"]), ("jax", res["jax_version"]),
             ("env step us by batch", by(res.get("env_step_us"))),
+            ("env step us unbatched / unrolled substeps",
+             f"{f(env.get('env_step_us_unbatched_1'))} / {f(env.get('env_step_us_unrolled_substeps_1'))}"),
             ("env solver recommended", f"{rec.get('setting')} ({f(rec.get('latency_us'))} us/step)"),
             ("trainer compile s by seeds", by(res.get("compile_s"))),
             ("trainer steps/s phase A/B", by(sps, "{}")),
@@ -170,6 +175,12 @@ def table(res: dict) -> str:
             ("SB3 SAC s/1000 steps", f(peer.get("sb3_s_per_1000_steps"))),
             ("project sac s/1000 steps", f(peer.get("sac_s_per_1000_steps"))),
             ("game_mbcd s/1000 steps (B, 1 seed)", f(peer.get("game_mbcd_s_per_1000_steps")))]
+    for k, v in ((res["parts"].get("trainer") or {}).get("by_seeds") or {}).items():
+        pr = v.get("probes") if isinstance(v, dict) else None
+        if isinstance(pr, dict):
+            rows.append((f"trainer {k} seeds: step ms / fit s / rollout s / SAC ms",
+                         f"{pr['c_step_ms']:.2f} / {pr['c_fit_s']:.2f} / {pr['c_rollout_s']:.2f} / "
+                         f"{pr['c_sac_update_ms']:.3f}"))
     for k, v in (res.get("targets") or {}).items():
         rows.append((f"target {k}", "not measured" if v is None else
                      f"{v['value']:.1f} vs {v['limit']} -> {'met' if v['met'] else 'MISSED'}"))
@@ -219,9 +230,10 @@ def main(argv=None) -> dict:
     print(f"[bench] {device}, jax {jax.__version__}, preset {args.preset}: {', '.join(only)}")
     todo = [p for p in PARTS if p in only and p not in skip]
     for i, name in enumerate(todo):
-        # its own budget plus the slack (or less the overrun) of the parts before it
-        budget = (budgets[name] if total_s is None
-                  else total.left() - 15 - sum(budgets[p] for p in todo[i + 1:]))
+        # its own budget (while the total lasts) plus what the later parts' budgets leave over
+        left = total.left() - 15
+        budget = (budgets[name] if total_s is None else
+                  min(left, budgets[name] + max(0.0, left - sum(budgets[p] for p in todo[i:]))))
         if budget < 15:
             res["part_status"][name] = "skipped: the command's total budget is spent"
             write(res, args.out)

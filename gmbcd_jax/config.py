@@ -154,7 +154,7 @@ PRESET_DEFAULTS: dict[str, dict] = {
     "thesis": {},
     # CPU-sized: the full schedule of a thesis study, 3 algorithms x 2 seeds, in minutes.
     "quick": {"model": {"n_members": 3, "hidden": [64, 64]},
-              "fit": {"batch_size": 256, "max_epochs": 20, "max_holdout": 1000},
+              "fit": {"batch_size": 512, "max_epochs": 10, "max_holdout": 1000},
               "m2ac": {"n_starts": 2000, "horizon": 5},
               "sac": {"hidden": [64, 64], "batch_size": 128},
               "schedule": {"d_sub_size": 2048, "sim_capacity": 20000},
@@ -189,7 +189,9 @@ def make_config(algorithm: str = "game_mbcd", preset: str = "thesis",
     return from_dict(Config, merged).validate()
 
 
-QUICK_ETA_SCALE = 0.05  # quick preset: 1/20 of the thesis' SAC steps for model-based algorithms
+# quick preset, model-based algorithms: train every QUICK_F_SCALE x F steps with 1/10 of the SAC
+# steps per env step (a 2-core CPU's 30 minutes for a study's 3 algorithms x 2 seeds).
+QUICK_F_SCALE, QUICK_ETA_SCALE = 4, 0.1
 
 
 def _adapt_algorithm(algorithm: str, preset: str) -> dict:
@@ -198,7 +200,8 @@ def _adapt_algorithm(algorithm: str, preset: str) -> dict:
     if preset == "tiny":  # keep the tiny schedule's step sizes
         d["schedule"] = {k: v for k, v in sched.items() if k == "real_ratio"}
     elif preset == "quick" and algorithm != "sac":
-        eta = sched.get("eta_values", ScheduleConfig.eta_values)
+        f, eta = (sched.get(k, getattr(ScheduleConfig, k)) for k in ("f_values", "eta_values"))
+        sched["f_values"] = [v * QUICK_F_SCALE for v in f]
         sched["eta_values"] = [v * QUICK_ETA_SCALE for v in eta]
     return d
 

@@ -112,6 +112,7 @@ def test_every_output_is_written_with_its_keys(written):
     for a in s["algorithms"].values():
         assert keys <= set(a)
         assert len(a["mean_return_per_context"]) == 4 and len(a["drop"]) == 3
+        assert a["steps_run"] == 6000
     md = (d / "summary.md").read_text()
     for title in ("Mean return per true context", "Drop at each change", "Final return",
                   "Detection delay", "Detection: false alarms",

@@ -1,7 +1,7 @@
 """Numerical faults stop loudly; killed runs and corrupted checkpoints resume exactly; outputs are safe."""
 import csv
+import json
 import os
-import pathlib
 import signal
 import subprocess
 import sys
@@ -11,10 +11,12 @@ import jax
 import numpy as np
 import pytest
 import yaml
+from PIL import Image
 
 from gmbcd_jax.cli import main as cli_main
 from gmbcd_jax.config import make_config
 from gmbcd_jax.envs import schedules
+from gmbcd_jax.experiments.analysis import COLUMNS
 from gmbcd_jax.trainer import runner
 from gmbcd_jax.trainer.checkpoint import CheckpointError, Checkpointer
 from gmbcd_jax.validation import ConfigError
@@ -161,3 +163,36 @@ def test_memory_stays_bounded_for_longer_runs(tmp_path):
     runner.run(long, scn, [0], str(tmp_path / "warm"), progress=False, resume=True)
     grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
     assert grown_mb < 64, grown_mb
+
+
+def test_suite_runs_its_studies_as_one_batch_and_writes_each_study(tmp_path):
+    """A suite's studies share one vmapped batch per algorithm; each study gets its own files,
+    with its own scenario's truth, and a summary that matches its episodes table."""
+    _study(tmp_path, "two_contexts")
+    one = tmp_path / "one_context.yaml"
+    one.write_text(yaml.safe_dump({"name": "one_context", "contexts": [{"duration": 1000}],
+                                   "algorithms": ["game_mbcd"], "seeds": 1, "steps": 1000,
+                                   "overrides": {"tiny": {"chunk_episodes": 2}}}))
+    suite = tmp_path / "suite.yaml"
+    suite.write_text(yaml.safe_dump({"name": "suite", "studies": [str(tmp_path / "two_contexts.yaml"), str(one)]}))
+    out = tmp_path / "res"
+    assert cli_main(["experiment", str(suite), "--preset", "tiny", "--seeds", "1", "--out", str(out),
+                     "--no-progress"]) == 0
+    assert (out / "suite" / "batch0" / "game_mbcd" / "checkpoints").is_dir()  # one batch of 2 runs
+    truth = {}
+    for name in ("two_contexts", "one_context"):
+        d = out / name
+        for f in ("experiment.json", "episodes.csv", "contexts.csv", "events.csv", "summary.json",
+                  "summary.md", "returns.png"):
+            assert (d / f).is_file(), f
+        with Image.open(d / "returns.png") as im:
+            assert im.format == "PNG" and im.size == (1000, 700)
+        eps = _episodes(d / "episodes.csv")
+        assert len(eps) == 10 and {r["seed"] for r in eps} == {"0"}
+        assert set(COLUMNS["episodes.csv"]) <= set(eps[0])
+        truth[name] = {(int(r["t_end"]) > 500, r["truth"]) for r in _episodes(d / "contexts.csv")}
+        s = json.loads((d / "summary.json").read_text())["algorithms"]["game_mbcd"]
+        last = [float(r["return"]) for r in eps][-5:]
+        assert s["final_return"]["mean"] == pytest.approx(np.mean(last), rel=1e-6)
+        assert len(json.loads((d / "experiment.json").read_text())["contexts"]) == (2 if name == "two_contexts" else 1)
+    assert truth["two_contexts"] == {(False, "0"), (True, "1")} and truth["one_context"] == {(False, "0"), (True, "0")}

@@ -41,7 +41,7 @@ def test_game_mbcd_detects_the_change_and_recalls_context_0(recur_run):
     for seed in ("0", "1"):
         ev = [e for e in events if e["seed"] == seed and e["full"] == "0"]
         assert ev, f"seed {seed}: no context switch"
-        first, last = ev[0], ev[-1]
+        first = ev[0]
         assert 1500 <= int(first["step"]) < 1700 and first["was_new"] == "1" and first["target"] == "1"
         back = [e for e in ev if int(e["step"]) >= 2500]
         assert back and back[0]["target"] == "0" and back[0]["was_new"] == "0"

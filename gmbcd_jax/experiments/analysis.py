@@ -287,7 +287,8 @@ def summary_from(res: Results, k: int = K_PRE, n_post: int = N_POST, window: int
             ll = res.loglik[res.loglik["algorithm"] == alg]
             for s in seeds:
                 runs[s]["loglik_slope"] = loglik_slope(ll[ll["seed"] == s])
-        agg = {"n_seeds": len(seeds), "has_detector": has_detector(alg)}
+        agg = {"n_seeds": len(seeds), "has_detector": has_detector(alg),
+               "steps_run": int(ep.groupby("seed")["t_end"].max().min())}
         for key, first in runs[seeds[0]].items():
             column = [runs[s][key] for s in seeds]
             agg[key] = [stat(vals) for vals in zip(*column)] if isinstance(first, list) else stat(column)
@@ -330,6 +331,10 @@ def markdown(summary: Mapping[str, Any]) -> str:
     lines = [f"# Summary: {summary['name']}", "",
              f"Preset `{summary['preset']}`, {summary['steps']} steps, episodes of "
              f"{summary['episode_length']} steps; mean ± std over seeds (see Definitions).", ""]
+    short = [f"{a} {s['steps_run']}" for a, s in algs.items() if s["steps_run"] < (summary["steps"] or 0)]
+    if short:
+        lines += [f"**Incomplete runs** (steps reached by every seed): {', '.join(short)} of "
+                  f"{summary['steps']}; the figures below cover only those steps.", ""]
 
     def section(title, header, rows):
         lines.extend([f"## {title}", ""] + _table(header, rows) + [""])

@@ -1,9 +1,12 @@
-"""Thesis studies: a YAML file names a scenario, algorithms, seeds and steps; `run_study` runs
-every algorithm's seeds as one vmapped batch and writes results/<name>/ (tables and figures)."""
+"""Thesis studies: a YAML file names a scenario, algorithms, seeds and steps (or, for a suite,
+several studies); `run_study` runs every algorithm's seeds, and the scenarios of a suite's studies
+that share a config, as one vmapped batch, and writes results/<name>/ (tables and figures)."""
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import fcntl
 import json
 import os
 import pathlib
@@ -24,7 +27,7 @@ from gmbcd_jax.validation import ConfigError, check_choice, check_keys, check_nu
 STUDY_DIR = pathlib.Path(__file__).resolve().parents[2] / "experiments"
 STUDY_KEYS = ("name", "scenario", "contexts", "scenario_steps", "algorithms", "seeds", "steps",
               "record", "overrides")
-RESULT_FILES = ("episodes", "contexts", "events")
+RESULT_FILES = ("episodes", "contexts", "events", "loglik")
 QUICK_SEEDS = 2
 
 
@@ -45,12 +48,7 @@ def known_studies() -> list[str]:
 
 def load_study(name_or_path: str) -> Study:
     """A study by name (experiments/<name>.yaml) or from a user's YAML path."""
-    path = pathlib.Path(name_or_path)
-    if not (path.suffix in (".yaml", ".yml") and path.exists()):
-        if name_or_path not in known_studies():
-            raise ConfigError("NAME", name_or_path, f"must be one of {known_studies()} or the path "
-                              "of a YAML study or scenario file")
-        path = STUDY_DIR / f"{name_or_path}.yaml"
+    path = _study_path(name_or_path)
     with open(path) as f:
         doc = yaml.safe_load(f)
     if not isinstance(doc, Mapping):
@@ -84,52 +82,170 @@ def default_preset() -> str:
     return "quick" if jax.default_backend() == "cpu" else "thesis"
 
 
-def run_study(study: Study, *, seeds: int | None = None, algorithms: Sequence[str] | None = None,
-              steps: int | None = None, preset: str | None = None, out: str | None = None,
-              force: bool = False, resume: bool = False, progress: bool = True) -> str:
-    """Runs the study and writes its results directory; returns its path."""
+@dataclasses.dataclass(frozen=True)
+class Suite:
+    """Several studies run together: each algorithm's runs of every study with the same steps,
+    record window and overrides are one vmapped batch (scenarios are traced)."""
+    name: str
+    studies: tuple
+
+
+def load(name_or_path: str) -> Study | Suite:
+    """A study, or a suite (a YAML file with `studies: [names or paths]`)."""
+    path = _study_path(name_or_path)
+    with open(path) as f:
+        doc = yaml.safe_load(f)
+    if isinstance(doc, Mapping) and "studies" in doc:
+        check_keys(f"{path}: ", doc.keys(), ("name", "studies"))
+        names = doc["studies"]
+        if not isinstance(names, list) or not names:
+            raise ConfigError(f"{path}: studies", names, "must be a non-empty list of study names or paths")
+        studies = tuple(load_study(n) for n in names)
+        dup = sorted({s.name for s in studies if [t.name for t in studies].count(s.name) > 1})
+        if dup:
+            raise ConfigError(f"{path}: studies", names, f"name the studies {dup} once each")
+        return Suite(name=doc.get("name", path.stem), studies=studies)
+    return load_study(name_or_path)
+
+
+def run_study(study: Study | Suite, *, seeds: int | None = None,
+              algorithms: Sequence[str] | None = None, steps: int | None = None,
+              preset: str | None = None, out: str | None = None, force: bool = False,
+              resume: bool = False, progress: bool = True) -> list[str]:
+    """Runs a study (out: its results directory, default results/<name>) or a suite (out: the
+    folder of its studies' directories, default results/); returns the results directories."""
     preset = preset or default_preset()
     check_choice("PRESET", preset, PRESETS)
-    algorithms = tuple(algorithms or study.algorithms)
-    for i, a in enumerate(algorithms):
+    for i, a in enumerate(algorithms or ()):
         check_choice(f"ALGOS[{i}]", a, ALGORITHMS)
+    if seeds is not None:
+        check_number("SEEDS", seeds, lo=1, integer=True)
+    if isinstance(study, Suite):
+        root, studies = out or "results", study.studies
+        dirs = [os.path.join(root, s.name) for s in studies]
+        batch_root = os.path.join(root, study.name)
+    else:
+        studies, dirs = (study,), [out or os.path.join("results", study.name)]
+        batch_root = None
+    pad_to = max(len(s.contexts) for s in studies)  # scenarios of one shape stack into a batch
+    plans = [_plan(s, d, seeds, _algorithms(s, algorithms, in_suite=batch_root is not None), steps,
+                   preset, pad_to) for s, d in zip(studies, dirs)]
+    plans = [p for p in plans if p.cfgs]
+    if not plans:
+        raise ConfigError("ALGOS", list(algorithms), "names no algorithm of the suite's studies")
+    batches = []  # (algorithm, its plans, the batch's checkpoint directory)
+    for i, group in enumerate(_batches(plans)):
+        for algo in dict.fromkeys(a for p in group for a in p.cfgs):
+            members = [p for p in group if algo in p.cfgs]
+            shared = batch_root is not None and len(members) > 1
+            batches.append((algo, members, os.path.join(batch_root, f"batch{i}", algo) if shared
+                            else os.path.join(members[0].out_dir, algo)))
+    for p in plans:  # everything is checked before anything is written or compiled
+        _prepare_out(p, p.cfgs, force, resume)
+    for algo, members, out_dir in batches:
+        if len(members) > 1:
+            _refuse_overwrite(out_dir, force, resume)
+    for p in plans:
+        with _locked(p.out_dir):
+            _write_experiment(p, preset)
+    for algo, members, out_dir in batches:
+        lanes = [(p, s) for p in members for s in p.seeds]
+        cfg = members[0].cfgs[algo]
+        print(f"[gmbcd_jax] {algo}: {' + '.join(p.study.name for p in members)}, "
+              f"{len(lanes)} runs in one batch")
+        result = runner.run(cfg, [p.scenario for p, _ in lanes], [s for _, s in lanes], out_dir,
+                            resume=resume, progress=progress, label=algo,
+                            run_dirs=[os.path.join(p.out_dir, algo) for p, _ in lanes])
+        if members[0].study.record and cfg.uses_models:
+            _write_loglik(cfg, result.state, algo, lanes)
+    for p in plans:
+        with _locked(p.out_dir):
+            redraw(p.out_dir)
+    return [p.out_dir for p in plans]
+
+
+@contextlib.contextmanager
+def _locked(out_dir: str):
+    """Serialises the writers of a study's shared files (runs of other ALGOS may run beside)."""
+    fd = os.open(out_dir, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def redraw(out_dir: str) -> list:
+    """Merges the algorithms' tables found in out_dir and re-draws its summaries and figures."""
+    from gmbcd_jax.experiments import analysis
+    with open(os.path.join(out_dir, "experiment.json")) as f:
+        algorithms = json.load(f)["algorithms"]
+    merge_results(out_dir, algorithms)
+    return analysis.write_all(out_dir)
+
+
+def _algorithms(study: Study, algorithms, in_suite: bool) -> tuple:
+    """ALGOS for one study; in a suite, those of ALGOS that the study lists."""
+    if not algorithms:
+        return study.algorithms
+    return tuple(a for a in algorithms if a in study.algorithms) if in_suite else tuple(algorithms)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Plan:
+    """One study as it will run: its scaled scenario, seeds and each algorithm's config."""
+    study: Study
+    out_dir: str
+    seeds: list
+    steps: int
+    contexts: list
+    scenario: schedules.Scenario
+    cfgs: dict
+    loglik_batch: int
+
+
+def _plan(study: Study, out_dir: str, seeds, algorithms, steps, preset, pad_to: int) -> _Plan:
     if seeds is None:  # the quick preset is the CPU default: keep it to minutes
         seeds = min(study.seeds, QUICK_SEEDS) if preset == "quick" else study.seeds
-    check_number("SEEDS", seeds, lo=1, integer=True)
-    n_seeds = seeds
     total = study.steps if steps is None else steps
-    out_dir = out or os.path.join("results", study.name)
-    _prepare_out(out_dir, force, resume)
     scale = total / study.steps
     contexts = _scaled(study.contexts, scale) if scale != 1 else list(study.contexts)
-    scenario = schedules.from_contexts(contexts, where=f"{study.name}: contexts")
+    scenario = schedules.from_contexts(contexts, where=f"{study.name}: contexts", pad_to=pad_to)
     cfgs = {}
-    for algo in algorithms:  # validate everything before compiling anything
+    for algo in algorithms:
         over = dict(study.overrides.get(preset, {}) or {})
         over["total_steps"] = total
         if study.record:
             over["record_start"] = int(study.record["start"] * scale)
             over["record_length"] = int(study.record["length"] * scale)
         cfgs[algo] = make_config(algo, preset, over)
-    print(f"[gmbcd_jax] study {study.name}: preset {preset} ({jax.default_backend()}), "
-          f"{n_seeds} seeds x {list(algorithms)}, {total} steps -> {out_dir}")
-    seed_list = list(range(n_seeds))
-    _write_experiment(out_dir, study, preset, algorithms, seed_list, total, contexts, scenario, cfgs)
-    loglik_rows = []
-    for algo, cfg in cfgs.items():
-        result = runner.run(cfg, scenario, seed_list, os.path.join(out_dir, algo), resume=resume,
-                            progress=progress, label=algo)
-        if study.record and cfg.uses_models:
-            loglik_rows += _loglik_rows(cfg, result.state, algo, seed_list,
-                                        int(study.record.get("batch", 200) * max(scale, 1e-9)) or 1)
-    merge_results(out_dir, algorithms)
-    if study.record:
-        _write_csv(os.path.join(out_dir, "loglik.csv"),
-                   ["algorithm", "seed", "member", "batch_start", "batch_end", "mean_loglik"], loglik_rows)
-    from gmbcd_jax.experiments import analysis
-    analysis.write_all(out_dir)
-    return out_dir
+    batch = int(study.record.get("batch", 200) * max(scale, 1e-9)) or 1 if study.record else 0
+    return _Plan(study, out_dir, list(range(seeds)), total, contexts, scenario, cfgs, batch)
 
+
+def _batches(plans: Sequence[_Plan]) -> list[list[_Plan]]:
+    """Plans whose configs agree (per algorithm) and whose scenarios stack, in one batch each."""
+    groups: list[list[_Plan]] = []
+    for p in plans:
+        for g in groups:
+            q = g[0]
+            if (p.loglik_batch == q.loglik_batch and p.scenario.n_contexts == q.scenario.n_contexts
+                    and all(q.cfgs.get(a, c) == c for a, c in p.cfgs.items())):
+                g.append(p)
+                break
+        else:
+            groups.append([p])
+    return groups
+
+
+def _study_path(name_or_path: str) -> pathlib.Path:
+    path = pathlib.Path(name_or_path)
+    if path.suffix in (".yaml", ".yml") and path.exists():
+        return path
+    if name_or_path not in known_studies():
+        raise ConfigError("NAME", name_or_path, f"must be one of {known_studies()} or the path "
+                          "of a YAML study or scenario file")
+    return STUDY_DIR / f"{name_or_path}.yaml"
 
 
 def _scaled(contexts, scale: float) -> list[dict]:
@@ -137,36 +253,56 @@ def _scaled(contexts, scale: float) -> list[dict]:
     return out
 
 
-def _prepare_out(out_dir: str, force: bool, resume: bool) -> None:
-    has_results = os.path.isdir(out_dir) and any(os.scandir(out_dir))
-    if has_results and not (force or resume):
-        raise ConfigError("OUT", out_dir, "already holds results: pass FORCE=1 (--force) to "
-                          "overwrite them, --resume to continue, or another OUT=dir")
-    if has_results and force and not resume:
-        shutil.rmtree(out_dir)
-    runner.check_writable(out_dir)
+def _prepare_out(plan: _Plan, algorithms, force: bool, resume: bool) -> None:
+    """A study's directory takes the algorithms' results; one that holds anything but an earlier
+    run of this study (experiment.json) counts as results throughout."""
+    d = plan.out_dir
+    if os.path.isdir(d) and any(os.scandir(d)) and not os.path.exists(os.path.join(d, "experiment.json")):
+        _refuse_overwrite(d, force, resume)
+    for algo in algorithms:
+        _refuse_overwrite(os.path.join(d, algo), force, resume)
+    runner.check_writable(d)
 
 
-def _write_experiment(out_dir, study, preset, algorithms, seeds, total, contexts, scenario, cfgs):
+def _refuse_overwrite(d: str, force: bool, resume: bool) -> None:
+    """A directory with results is kept unless forced (or resumed)."""
+    if os.path.isdir(d) and any(os.scandir(d)):
+        if not (force or resume):
+            raise ConfigError("OUT", d, "already holds results: pass FORCE=1 (--force) to "
+                              "overwrite them, --resume to continue, or another OUT=dir")
+        if force and not resume:
+            shutil.rmtree(d)
+
+
+def _write_experiment(plan: _Plan, preset: str) -> None:
+    """experiment.json: the study, its true contexts and the configs of the algorithms run so far
+    (a later invocation with other ALGOS on the same steps, seeds and preset adds its own)."""
     from gmbcd_jax.config import to_dict
-    rows = []
-    for c, start, truth in zip(contexts, np.asarray(scenario.start), np.asarray(scenario.truth_id)):
-        full = {"type": c.get("type", "stationary"), "duration": int(c["duration"])}
-        rows.append(full)
-    values = np.asarray(scenario.values)
-    for i, row in enumerate(rows):
-        row.update(leg_factor=float(values[i, 0]), target_velocity=float(values[i, 1]),
-                   wind=float(values[i, 2]), start=int(scenario.start[i]), truth_id=int(scenario.truth_id[i]))
-    doc = {"name": study.name, "algorithms": list(algorithms), "seeds": seeds, "steps": total,
-           "preset": preset, "episode_length": next(iter(cfgs.values())).episode_length,
+    scn = plan.scenario
+    values, starts, truth = (np.asarray(x) for x in (scn.values, scn.start, scn.truth_id))
+    rows = [{"type": c.get("type", "stationary"), "duration": int(c["duration"]),
+             "leg_factor": float(values[i, 0]), "target_velocity": float(values[i, 1]),
+             "wind": float(values[i, 2]), "start": int(starts[i]), "truth_id": int(truth[i])}
+            for i, c in enumerate(plan.contexts)]
+    path = os.path.join(plan.out_dir, "experiment.json")
+    doc = {"name": plan.study.name, "algorithms": [], "seeds": plan.seeds, "steps": plan.steps,
+           "preset": preset, "episode_length": next(iter(plan.cfgs.values())).episode_length,
            "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
-           "contexts": rows, "configs": {a: to_dict(c) for a, c in cfgs.items()}}
-    with open(os.path.join(out_dir, "experiment.json"), "w") as f:
+           "contexts": rows, "configs": {}}
+    if os.path.exists(path):
+        with open(path) as f:
+            old = json.load(f)
+        if all(old.get(k) == doc[k] for k in ("seeds", "steps", "preset", "contexts")):
+            doc["configs"] = {a: c for a, c in old.get("configs", {}).items() if a not in plan.cfgs}
+    doc["configs"].update({a: to_dict(c) for a, c in plan.cfgs.items()})
+    doc["algorithms"] = [a for a in dict.fromkeys(plan.study.algorithms + tuple(doc["configs"]))
+                         if a in doc["configs"]]
+    with open(path, "w") as f:
         json.dump(doc, f, indent=2)
 
 
 def merge_results(out_dir: str, algorithms: Sequence[str]) -> None:
-    """Concatenates every algorithm's tables into out_dir/{episodes,contexts,events}.csv."""
+    """Concatenates every algorithm's tables into out_dir/{episodes,contexts,events,loglik}.csv."""
     for name in RESULT_FILES:
         header, rows = None, []
         for algo in algorithms:
@@ -198,16 +334,21 @@ def member_loglik_batches(ens_cfg, model, record, batch: int) -> jax.Array:
     return lp.reshape(lp.shape[0], -1, batch).mean(-1).T
 
 
-def _loglik_rows(cfg, state, algo, seeds, batch) -> list[list]:
-    """Figure 4: the live rollout model at the end of the run on the recorded window."""
+def _write_loglik(cfg, state, algo: str, lanes) -> None:
+    """Figure 4: the live rollout model at the end of the run on the recorded window, written to
+    each lane's <study>/<algo>/loglik.csv."""
     z = state.lib.z
     models = jax.tree.map(lambda x: x[jnp.arange(x.shape[0]), z], state.lib.slots.rollout_model)
-    ll = jax.vmap(lambda m, rec: member_loglik_batches(cfg.model, m, rec, batch))(models, state.record)
-    ll = np.asarray(ll)
-    rows = []
-    for r, seed in enumerate(seeds):
+    batch = lanes[0][0].loglik_batch
+    ll = np.asarray(jax.vmap(lambda m, rec: member_loglik_batches(cfg.model, m, rec, batch))(
+        models, state.record))
+    rows: dict[str, list] = {}
+    for r, (plan, seed) in enumerate(lanes):
         for b in range(ll.shape[1]):
             start = cfg.record_start + b * batch
             for member in range(ll.shape[2]):
-                rows.append([algo, seed, member, start, start + batch, float(ll[r, b, member])])
-    return rows
+                rows.setdefault(plan.out_dir, []).append(
+                    [algo, seed, member, start, start + batch, float(ll[r, b, member])])
+    for out_dir, rs in rows.items():
+        _write_csv(os.path.join(out_dir, algo, "loglik.csv"),
+                   ["algorithm", "seed", "member", "batch_start", "batch_end", "mean_loglik"], rs)

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from gmbcd_jax.config import Config, to_dict
 from gmbcd_jax.envs.schedules import Scenario, stack
-from gmbcd_jax.trainer.checkpoint import Checkpointer, CheckpointError
+from gmbcd_jax.trainer.checkpoint import Checkpointer
 from gmbcd_jax.trainer.train import FAULT_BITS, EpisodeMetrics, RunState, make_train, vmap_runs
 from gmbcd_jax.validation import ConfigError
 
@@ -130,9 +130,10 @@ def _jitted(cfg: Config, what, build, **jit_kwargs):
 
 def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[int], out_dir: str, *,
         resume: bool = False, progress: bool = True, devices=None, label: str | None = None,
-        max_chunks: int | None = None) -> RunResult:
+        max_chunks: int | None = None, run_dirs: Sequence[str] | None = None) -> RunResult:
     """Trains every seed for cfg.total_steps, writing metrics and checkpoints under out_dir.
 
+    run_dirs: where each run's metrics go (default out_dir for all; a batch of several studies).
     max_chunks stops after that many chunks (for tests and time-boxed sessions; resume continues).
     """
     check_writable(out_dir)
@@ -147,7 +148,7 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
         resumed_from = start
     elif resume:
         print(f"[gmbcd_jax] nothing to resume in {out_dir}: starting from scratch")
-    writer = MetricsWriter(out_dir, label, batch.seeds, cfg)
+    writer = MetricsWriter(run_dirs or [out_dir] * len(batch.seeds), label, batch.seeds, cfg)
     writer.truncate(start)
     _write_json(os.path.join(out_dir, "config.json"), to_dict(cfg))
 
@@ -191,62 +192,64 @@ def _raise_on_fault(m: EpisodeMetrics, seeds, ep_len: int, label: str, ckpt: Che
 
 class MetricsWriter:
     """Appends per-episode rows (episodes.csv), per-block context rows (contexts.csv) and
-    rewrites the event log (events.csv) of one algorithm's batch."""
+    rewrites the event log (events.csv) of one algorithm's batch; run r writes to run_dirs[r]."""
 
-    def __init__(self, out_dir: str, label: str, seeds, cfg: Config):
-        self.dir, self.label, self.seeds, self.cfg = out_dir, label, list(seeds), cfg
+    def __init__(self, run_dirs: Sequence[str], label: str, seeds, cfg: Config):
+        self.label, self.seeds, self.cfg = label, list(seeds), cfg
+        self.runs: dict[str, list[int]] = {}  # directory -> its runs
+        for r, d in enumerate(run_dirs):
+            self.runs.setdefault(d, []).append(r)
         self.files = {"episodes": ["algorithm", "seed", "episode", "t_end"]
                       + [CSV_NAMES.get(c, c) for c in EPISODE_COLUMNS],
                       "contexts": ["algorithm", "seed", "t_end", "detected", "truth"]}
 
-    def path(self, name: str) -> str:
-        return os.path.join(self.dir, f"{name}.csv")
-
     def truncate(self, episodes_kept: int) -> None:
         """Keeps only the rows of episodes before `episodes_kept` (all files get a header)."""
         limit_t = episodes_kept * self.cfg.episode_length
-        for name, header in self.files.items():
-            rows = []
-            if os.path.exists(self.path(name)) and episodes_kept > 0:
-                with open(self.path(name)) as f:
-                    col = "episode" if name == "episodes" else "t_end"
-                    rows = [r for r in csv.DictReader(f)
-                            if (int(r[col]) < episodes_kept if col == "episode" else int(r[col]) <= limit_t)]
-            with open(self.path(name), "w", newline="") as f:
-                w = csv.DictWriter(f, header)
-                w.writeheader()
-                w.writerows(rows)
-        if episodes_kept == 0:
-            with open(self.path("events"), "w", newline="") as f:
-                csv.writer(f).writerow(EVENT_COLUMNS)
+        for d in self.runs:
+            os.makedirs(d, exist_ok=True)
+            for name, header in self.files.items():
+                path, rows = os.path.join(d, f"{name}.csv"), []
+                if os.path.exists(path) and episodes_kept > 0:
+                    with open(path) as f:
+                        col = "episode" if name == "episodes" else "t_end"
+                        rows = [r for r in csv.DictReader(f)
+                                if (int(r[col]) < episodes_kept if col == "episode" else int(r[col]) <= limit_t)]
+                with open(path, "w", newline="") as f:
+                    w = csv.DictWriter(f, header)
+                    w.writeheader()
+                    w.writerows(rows)
+            if episodes_kept == 0:
+                with open(os.path.join(d, "events.csv"), "w", newline="") as f:
+                    csv.writer(f).writerow(EVENT_COLUMNS)
 
     def append(self, m: EpisodeMetrics, state: RunState) -> None:
-        block = self.cfg.metrics_block
-        with open(self.path("episodes"), "a", newline="") as f:
-            w = csv.writer(f)
-            for r, seed in enumerate(self.seeds):
-                for e in range(m.ret.shape[1]):
-                    w.writerow([self.label, seed, int(m.episode[r, e]), int(m.t_end[r, e])]
-                               + [_fmt(getattr(m, c)[r, e]) for c in EPISODE_COLUMNS])
-            _sync(f)
-        with open(self.path("contexts"), "a", newline="") as f:
-            w = csv.writer(f)
-            for r, seed in enumerate(self.seeds):
-                for e in range(m.ret.shape[1]):
-                    t0 = int(m.t_end[r, e]) - self.cfg.episode_length
-                    for b in range(m.z_blocks.shape[2]):
-                        w.writerow([self.label, seed, t0 + (b + 1) * block,
-                                    int(m.z_blocks[r, e, b]), int(m.truth_blocks[r, e, b])])
-            _sync(f)
-        ev = jax.device_get(state.events)
-        with open(self.path("events"), "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(EVENT_COLUMNS)
-            for r, seed in enumerate(self.seeds):
-                for i in range(min(int(ev.n[r]), self.cfg.max_events)):
-                    w.writerow([self.label, seed, int(ev.step[r, i]), int(ev.source[r, i]),
-                                int(ev.target[r, i]), int(ev.was_new[r, i]), int(ev.full[r, i])])
-            _sync(f)
+        block, ev = self.cfg.metrics_block, jax.device_get(state.events)
+        for d, runs in self.runs.items():
+            with open(os.path.join(d, "episodes.csv"), "a", newline="") as f:
+                w = csv.writer(f)
+                for r in runs:
+                    for e in range(m.ret.shape[1]):
+                        w.writerow([self.label, self.seeds[r], int(m.episode[r, e]), int(m.t_end[r, e])]
+                                   + [_fmt(getattr(m, c)[r, e]) for c in EPISODE_COLUMNS])
+                _sync(f)
+            with open(os.path.join(d, "contexts.csv"), "a", newline="") as f:
+                w = csv.writer(f)
+                for r in runs:
+                    for e in range(m.ret.shape[1]):
+                        t0 = int(m.t_end[r, e]) - self.cfg.episode_length
+                        for b in range(m.z_blocks.shape[2]):
+                            w.writerow([self.label, self.seeds[r], t0 + (b + 1) * block,
+                                        int(m.z_blocks[r, e, b]), int(m.truth_blocks[r, e, b])])
+                _sync(f)
+            with open(os.path.join(d, "events.csv"), "w", newline="") as f:
+                w = csv.writer(f)
+                w.writerow(EVENT_COLUMNS)
+                for r in runs:
+                    for i in range(min(int(ev.n[r]), self.cfg.max_events)):
+                        w.writerow([self.label, self.seeds[r], int(ev.step[r, i]), int(ev.source[r, i]),
+                                    int(ev.target[r, i]), int(ev.was_new[r, i]), int(ev.full[r, i])])
+                _sync(f)
 
 
 def _fmt(x) -> str:

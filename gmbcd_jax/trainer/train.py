@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from gmbcd_jax.agents.sac import SACState, sac_init, sac_train, select_action
+from gmbcd_jax.agents.sac import sac_init, sac_train, select_action
 from gmbcd_jax.buffers import (RingBuffer, Transition, buffer_add_batch, buffer_init,
                                buffer_sample, transition_zeros)
 from gmbcd_jax.config import Config
@@ -61,32 +61,19 @@ class EventLog:
     n: jax.Array
 
 
-@struct.dataclass
-class Accum:
-    """Per-episode sums, reset at every episode start."""
-    ret: jax.Array
-    abs_vel_err: jax.Array
-    max_W: jax.Array
-    n_fits: jax.Array
-    fit_epochs: jax.Array
-    holdout_nll: jax.Array
-    fit_epochs_cusum: jax.Array
-    holdout_nll_cusum: jax.Array
-    n_rollouts: jax.Array
-    u_mean: jax.Array
-    sim_reward: jax.Array
-    n_sac_updates: jax.Array
-    n_sac_calls: jax.Array
-    q_loss: jax.Array
-    policy_loss: jax.Array
-    alpha: jax.Array
-    entropy: jax.Array
-    nonfinite: jax.Array
+# Per-episode sums (reset at every episode start), by name and dtype; EpisodeMetrics averages them.
+ACCUM = {**dict.fromkeys(("ret", "abs_vel_err", "max_W", "holdout_nll", "holdout_nll_cusum", "u_mean",
+                          "sim_reward", "q_loss", "policy_loss", "alpha", "entropy"), jnp.float32),
+         **dict.fromkeys(("n_fits", "fit_epochs", "fit_epochs_cusum", "n_rollouts", "n_sac_updates",
+                          "n_sac_calls", "nonfinite"), jnp.int32)}
 
-    @staticmethod
-    def zeros() -> "Accum":
-        f, i = jnp.float32(0), jnp.int32(0)
-        return Accum(f, f, f, i, i, f, i, f, i, f, f, i, i, f, f, f, f, i)
+
+def accum_zeros() -> dict:
+    return {k: jnp.zeros((), dtype) for k, dtype in ACCUM.items()}
+
+
+def accum_add(acc: dict, **terms) -> dict:
+    return {**acc, **{k: acc[k] + v for k, v in terms.items()}}
 
 
 @struct.dataclass
@@ -100,7 +87,7 @@ class RunState:
     spare_cusum: EnsembleState  # [K_max] fresh CUSUM models, drawn at init, for new contexts
     record: Transition         # real transitions of the record window (Figure 4)
     events: EventLog
-    acc: Accum
+    acc: dict                  # ACCUM: this episode's sums
     totals: dict               # run totals: fits, rollouts, sac_updates
 
 
@@ -193,7 +180,7 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
             spare_cusum=jax.vmap(lambda k: ensemble_init(k, ens_cfg))(jax.random.split(k_spare, cfg.k_max)),
             record=transition_zeros(obs_dim, act_dim, (cfg.record_length,)),
             events=EventLog(zi, zi, zi, zi.astype(bool), zi.astype(bool), jnp.int32(0)),
-            acc=Accum.zeros(), totals={k: jnp.int32(0) for k in ("fits", "rollouts", "sac_updates")})
+            acc=accum_zeros(), totals={k: jnp.int32(0) for k in ("fits", "rollouts", "sac_updates")})
 
     # ---- the model player and the policy player, every F steps ---------------------------------
 
@@ -234,12 +221,9 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
 
             sim, roll_m = cond_any(due & started, rollout, (sim, jnp.zeros(2)))
             faults |= jnp.where(jnp.isfinite(roll_m).all(), 0, FAULT_BITS["rollouts"])
-            acc = acc.replace(
-                fit_epochs=acc.fit_epochs + info.epochs, holdout_nll=acc.holdout_nll + info.holdout_nll.mean(),
-                fit_epochs_cusum=acc.fit_epochs_cusum + info_c.epochs,
-                holdout_nll_cusum=acc.holdout_nll_cusum + info_c.holdout_nll.mean(),
-                n_rollouts=acc.n_rollouts + started, u_mean=acc.u_mean + roll_m[0],
-                sim_reward=acc.sim_reward + roll_m[1])
+            acc = accum_add(acc, fit_epochs=info.epochs, holdout_nll=info.holdout_nll.mean(),
+                            fit_epochs_cusum=info_c.epochs, holdout_nll_cusum=info_c.holdout_nll.mean(),
+                            n_rollouts=started.astype(jnp.int32), u_mean=roll_m[0], sim_reward=roll_m[1])
             use_sim = started & (sim.count > 0)
         else:
             use_sim = jnp.bool_(False)
@@ -259,12 +243,10 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
 
         agent, sac_m = sac_train(sac_cfg, slot.agent, k_sac, n_updates, sample_batch)
         faults |= jnp.where(jnp.isfinite(jnp.stack(list(sac_m.values()))).all(), 0, FAULT_BITS["sac"])
-        acc = acc.replace(
-            n_fits=acc.n_fits + cfg.uses_models, n_sac_updates=acc.n_sac_updates + n_updates,
-            n_sac_calls=acc.n_sac_calls + (n_updates > 0),
-            q_loss=acc.q_loss + sac_m["q_loss"], policy_loss=acc.policy_loss + sac_m["policy_loss"],
-            alpha=acc.alpha + sac_m["alpha"], entropy=acc.entropy + sac_m["entropy"],
-            nonfinite=acc.nonfinite | faults)
+        acc = accum_add(acc, n_fits=jnp.int32(cfg.uses_models), n_sac_updates=n_updates,
+                        n_sac_calls=(n_updates > 0).astype(jnp.int32), q_loss=sac_m["q_loss"],
+                        policy_loss=sac_m["policy_loss"], alpha=sac_m["alpha"], entropy=sac_m["entropy"])
+        acc["nonfinite"] = acc["nonfinite"] | faults
         slot = slot.replace(rollout_model=rollout_model, cusum_model=cusum_model, agent=agent,
                             since_train=jnp.int32(0))
         totals = {"fits": rs.totals["fits"] + cfg.uses_models,
@@ -283,10 +265,9 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
         env_params, _ = params_at(p.scenario, rs.t)
         env_state, info = env.step(rs.env_state, action, env_params)
         tr = Transition(obs=obs, action=action, reward=info.reward, next_obs=env_state.obs)
-        acc = rs.acc.replace(
-            ret=rs.acc.ret + info.reward,
-            abs_vel_err=rs.acc.abs_vel_err + jnp.abs(info.x_velocity - env_params.target_velocity),
-            nonfinite=rs.acc.nonfinite | jnp.where(jnp.isfinite(env_state.obs).all(), 0, FAULT_BITS["env"]))
+        acc = accum_add(rs.acc, ret=info.reward,
+                        abs_vel_err=jnp.abs(info.x_velocity - env_params.target_velocity))
+        acc["nonfinite"] = acc["nonfinite"] | jnp.where(jnp.isfinite(env_state.obs).all(), 0, FAULT_BITS["env"])
         sim, events = rs.sim, rs.events
         if cfg.uses_detection:
             z_old = lib.z
@@ -301,7 +282,7 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
                               was_new=events.was_new.at[at].set(ev.was_new, mode="drop"),
                               full=events.full.at[at].set(ev.full, mode="drop"),
                               n=events.n + logged)
-            acc = acc.replace(max_W=jnp.maximum(acc.max_W, ev.max_W))
+            acc["max_W"] = jnp.maximum(acc["max_W"], ev.max_W)
         lib = record_transition(lib, tr)
         record = rs.record
         if cfg.record_length:
@@ -320,7 +301,7 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
     def run_episode(rs: RunState, p: TrainParams):
         key, k_reset = jax.random.split(rs.key)
         switches0 = rs.events.n
-        rs = rs.replace(key=key, env_state=env.reset(k_reset), acc=Accum.zeros())
+        rs = rs.replace(key=key, env_state=env.reset(k_reset), acc=accum_zeros())
 
         def block(r, _):
             r = jax.lax.scan(lambda x, _: (env_step(x, p), None), r, None, length=cfg.metrics_block)[0]
@@ -328,18 +309,16 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
 
         rs, (z_blocks, truth_blocks) = jax.lax.scan(block, rs, None, length=blocks)
         a = rs.acc
-        fits = jnp.maximum(a.n_fits, 1)
-        calls = jnp.maximum(a.n_sac_calls, 1)
-        rolls = jnp.maximum(a.n_rollouts, 1)
+        per = lambda k, n: a[k] / jnp.maximum(a[n], 1)  # mean over the episode's fits, calls, ...
         m = EpisodeMetrics(
-            episode=rs.episode, t_end=rs.t, ret=a.ret, mean_abs_vel_err=a.abs_vel_err / cfg.episode_length,
-            max_W=a.max_W, n_contexts=rs.lib.n_contexts, n_switches=rs.events.n - switches0,
-            z_blocks=z_blocks, truth_blocks=truth_blocks, n_fits=a.n_fits,
-            fit_epochs=a.fit_epochs / fits, holdout_nll=a.holdout_nll / fits,
-            fit_epochs_cusum=a.fit_epochs_cusum / fits, holdout_nll_cusum=a.holdout_nll_cusum / fits,
-            n_rollouts=a.n_rollouts, u_mean=a.u_mean / rolls, sim_reward=a.sim_reward / rolls,
-            n_sac_updates=a.n_sac_updates, q_loss=a.q_loss / calls, policy_loss=a.policy_loss / calls,
-            alpha=a.alpha / calls, entropy=a.entropy / calls, nonfinite=a.nonfinite)
+            episode=rs.episode, t_end=rs.t, ret=a["ret"], mean_abs_vel_err=a["abs_vel_err"] / cfg.episode_length,
+            max_W=a["max_W"], n_contexts=rs.lib.n_contexts, n_switches=rs.events.n - switches0,
+            z_blocks=z_blocks, truth_blocks=truth_blocks, n_fits=a["n_fits"],
+            fit_epochs=per("fit_epochs", "n_fits"), holdout_nll=per("holdout_nll", "n_fits"),
+            fit_epochs_cusum=per("fit_epochs_cusum", "n_fits"), holdout_nll_cusum=per("holdout_nll_cusum", "n_fits"),
+            n_rollouts=a["n_rollouts"], u_mean=per("u_mean", "n_rollouts"), sim_reward=per("sim_reward", "n_rollouts"),
+            n_sac_updates=a["n_sac_updates"], q_loss=per("q_loss", "n_sac_calls"), policy_loss=per("policy_loss", "n_sac_calls"),
+            alpha=per("alpha", "n_sac_calls"), entropy=per("entropy", "n_sac_calls"), nonfinite=a["nonfinite"])
         return rs.replace(episode=rs.episode + 1), m
 
     def run_chunk(rs: RunState, p: TrainParams, n_episodes: int):
