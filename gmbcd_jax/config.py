@@ -154,7 +154,7 @@ PRESET_DEFAULTS: dict[str, dict] = {
     "thesis": {},
     # CPU-sized: the full schedule of a thesis study, 3 algorithms x 2 seeds, in minutes.
     "quick": {"model": {"n_members": 3, "hidden": [64, 64]},
-              "fit": {"batch_size": 512, "max_epochs": 10, "max_holdout": 1000},
+              "fit": {"batch_size": 256, "max_epochs": 20, "max_holdout": 1000},
               "m2ac": {"n_starts": 2000, "horizon": 5},
               "sac": {"hidden": [64, 64], "batch_size": 128},
               "schedule": {"d_sub_size": 2048, "sim_capacity": 20000},
@@ -189,8 +189,9 @@ def make_config(algorithm: str = "game_mbcd", preset: str = "thesis",
     return from_dict(Config, merged).validate()
 
 
-# quick preset, model-based algorithms: train every QUICK_F_SCALE x F steps with 1/10 of the SAC
-# steps per env step (a 2-core CPU's 30 minutes for a study's 3 algorithms x 2 seeds).
+# quick preset, model-based algorithms: train every QUICK_F_SCALE x F steps (a quarter of the
+# fits, the CPU's main cost) with 1/10 of the SAC steps per env step (2-core CPU, drift_leg,
+# 2 seeds: game_mbcd in 21 minutes).
 QUICK_F_SCALE, QUICK_ETA_SCALE = 4, 0.1
 
 
