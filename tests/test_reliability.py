@@ -122,6 +122,14 @@ def test_existing_results_are_not_overwritten(tmp_path, capsys):
     assert (out / "episodes.csv").read_text() == "precious"
 
 
+def test_one_results_directory_per_run(tmp_path):
+    cfg = make_config("sac", "tiny", TINY)
+    with pytest.raises(ConfigError, match="one directory per seed"):
+        runner.run(cfg, schedules.from_contexts(SCN), [0, 1], str(tmp_path), progress=False,
+                   run_dirs=[str(tmp_path / "a")])
+    assert not (tmp_path / "checkpoints").exists()
+
+
 def test_unwritable_output_fails_before_training(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("x")

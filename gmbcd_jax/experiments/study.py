@@ -49,8 +49,15 @@ def known_studies() -> list[str]:
 def load_study(name_or_path: str) -> Study:
     """A study by name (experiments/<name>.yaml) or from a user's YAML path."""
     path = _study_path(name_or_path)
+    return _study_from(path, _read_yaml(path))
+
+
+def _read_yaml(path: pathlib.Path):
     with open(path) as f:
-        doc = yaml.safe_load(f)
+        return yaml.safe_load(f)
+
+
+def _study_from(path: pathlib.Path, doc) -> Study:
     if not isinstance(doc, Mapping):
         raise ConfigError(str(path), doc, "must be a YAML mapping")
     check_keys(f"{path}: ", doc.keys(), STUDY_KEYS)
@@ -93,8 +100,7 @@ class Suite:
 def load(name_or_path: str) -> Study | Suite:
     """A study, or a suite (a YAML file with `studies: [names or paths]`)."""
     path = _study_path(name_or_path)
-    with open(path) as f:
-        doc = yaml.safe_load(f)
+    doc = _read_yaml(path)
     if isinstance(doc, Mapping) and "studies" in doc:
         check_keys(f"{path}: ", doc.keys(), ("name", "studies"))
         names = doc["studies"]
@@ -105,7 +111,7 @@ def load(name_or_path: str) -> Study | Suite:
         if dup:
             raise ConfigError(f"{path}: studies", names, f"name the studies {dup} once each")
         return Suite(name=doc.get("name", path.stem), studies=studies)
-    return load_study(name_or_path)
+    return _study_from(path, doc)
 
 
 def run_study(study: Study | Suite, *, seeds: int | None = None,
@@ -141,7 +147,7 @@ def run_study(study: Study | Suite, *, seeds: int | None = None,
             batches.append((algo, members, os.path.join(batch_root, f"batch{i}", algo) if shared
                             else os.path.join(members[0].out_dir, algo)))
     for p in plans:  # everything is checked before anything is written or compiled
-        _prepare_out(p, p.cfgs, force, resume)
+        _prepare_out(p, force, resume)
     for algo, members, out_dir in batches:
         if len(members) > 1:
             _refuse_overwrite(out_dir, force, resume)
@@ -219,7 +225,7 @@ def _plan(study: Study, out_dir: str, seeds, algorithms, steps, preset, pad_to: 
             over["record_start"] = int(study.record["start"] * scale)
             over["record_length"] = int(study.record["length"] * scale)
         cfgs[algo] = make_config(algo, preset, over)
-    batch = int(study.record.get("batch", 200) * max(scale, 1e-9)) or 1 if study.record else 0
+    batch = (int(study.record.get("batch", 200) * max(scale, 1e-9)) or 1) if study.record else 0
     return _Plan(study, out_dir, list(range(seeds)), total, contexts, scenario, cfgs, batch)
 
 
@@ -253,13 +259,13 @@ def _scaled(contexts, scale: float) -> list[dict]:
     return out
 
 
-def _prepare_out(plan: _Plan, algorithms, force: bool, resume: bool) -> None:
+def _prepare_out(plan: _Plan, force: bool, resume: bool) -> None:
     """A study's directory takes the algorithms' results; one that holds anything but an earlier
     run of this study (experiment.json) counts as results throughout."""
     d = plan.out_dir
     if os.path.isdir(d) and any(os.scandir(d)) and not os.path.exists(os.path.join(d, "experiment.json")):
         _refuse_overwrite(d, force, resume)
-    for algo in algorithms:
+    for algo in plan.cfgs:
         _refuse_overwrite(os.path.join(d, algo), force, resume)
     runner.check_writable(d)
 

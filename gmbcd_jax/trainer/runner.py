@@ -136,6 +136,8 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
     run_dirs: where each run's metrics go (default out_dir for all; a batch of several studies).
     max_chunks stops after that many chunks (for tests and time-boxed sessions; resume continues).
     """
+    if run_dirs is not None and len(run_dirs) != len(seeds):
+        raise ConfigError("run_dirs", len(run_dirs), f"need one directory per seed ({len(seeds)})")
     check_writable(out_dir)
     label = label or cfg.algorithm
     batch = BatchRun(cfg, scenarios, seeds, devices)

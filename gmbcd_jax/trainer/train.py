@@ -311,14 +311,18 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
         a = rs.acc
         per = lambda k, n: a[k] / jnp.maximum(a[n], 1)  # mean over the episode's fits, calls, ...
         m = EpisodeMetrics(
-            episode=rs.episode, t_end=rs.t, ret=a["ret"], mean_abs_vel_err=a["abs_vel_err"] / cfg.episode_length,
-            max_W=a["max_W"], n_contexts=rs.lib.n_contexts, n_switches=rs.events.n - switches0,
-            z_blocks=z_blocks, truth_blocks=truth_blocks, n_fits=a["n_fits"],
-            fit_epochs=per("fit_epochs", "n_fits"), holdout_nll=per("holdout_nll", "n_fits"),
-            fit_epochs_cusum=per("fit_epochs_cusum", "n_fits"), holdout_nll_cusum=per("holdout_nll_cusum", "n_fits"),
-            n_rollouts=a["n_rollouts"], u_mean=per("u_mean", "n_rollouts"), sim_reward=per("sim_reward", "n_rollouts"),
-            n_sac_updates=a["n_sac_updates"], q_loss=per("q_loss", "n_sac_calls"), policy_loss=per("policy_loss", "n_sac_calls"),
-            alpha=per("alpha", "n_sac_calls"), entropy=per("entropy", "n_sac_calls"), nonfinite=a["nonfinite"])
+            episode=rs.episode, t_end=rs.t, ret=a["ret"],
+            mean_abs_vel_err=a["abs_vel_err"] / cfg.episode_length, max_W=a["max_W"],
+            n_contexts=rs.lib.n_contexts, n_switches=rs.events.n - switches0,
+            z_blocks=z_blocks, truth_blocks=truth_blocks,
+            n_fits=a["n_fits"], fit_epochs=per("fit_epochs", "n_fits"),
+            holdout_nll=per("holdout_nll", "n_fits"), fit_epochs_cusum=per("fit_epochs_cusum", "n_fits"),
+            holdout_nll_cusum=per("holdout_nll_cusum", "n_fits"),
+            n_rollouts=a["n_rollouts"], u_mean=per("u_mean", "n_rollouts"),
+            sim_reward=per("sim_reward", "n_rollouts"),
+            n_sac_updates=a["n_sac_updates"], q_loss=per("q_loss", "n_sac_calls"),
+            policy_loss=per("policy_loss", "n_sac_calls"), alpha=per("alpha", "n_sac_calls"),
+            entropy=per("entropy", "n_sac_calls"), nonfinite=a["nonfinite"])
         return rs.replace(episode=rs.episode + 1), m
 
     def run_chunk(rs: RunState, p: TrainParams, n_episodes: int):
