@@ -2,8 +2,8 @@
 
 (a) Latency: microseconds per env step inside one jitted `lax.scan` of `scan_steps` steps, at the
 project's EnvConfig, for vmapped batches of 1, 8, 64 and 1024 envs (the trainer always vmaps
-over runs, so "1" is a vmapped batch of one), for one unbatched env, and for a vmapped env whose
-five physics substeps are unrolled instead of brax's `lax.scan` over them.
+over runs, so "1" is a vmapped batch of one), for one unbatched env, and with the solver's loops
+built each other way (`EnvConfig.solver_loops`: MJX's own, fixed masked scans, unrolled).
 (b) Solver settings (Newton/CG iterations, line-search iterations, tolerance): each one's
 single-env latency and, in the study (on by default off a GPU), its physics against brax's
 default (4, 50): free rollouts of `study_steps` steps from `study_seeds` reset states under five
@@ -30,11 +30,10 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from brax.mjx import pipeline as mjx_pipeline
 from mujoco import mjx
 
 from benchmarks import Deadline, aot_compile, timed
-from gmbcd_jax.envs.halfcheetah import ACT_DIM, EnvConfig, EnvParams, EnvState, NonStationaryHalfCheetah
+from gmbcd_jax.envs.halfcheetah import ACT_DIM, SOLVER_LOOPS, EnvConfig, EnvParams, EnvState, NonStationaryHalfCheetah
 
 STUDY_JSON = os.path.join(os.path.dirname(__file__), "env_solver.json")  # tracked: travels
 FAMILIES = ("smooth", "uniform", "gait", "bang", "hold")
@@ -85,13 +84,13 @@ SETTINGS = (  # in the order their latency is measured (the likeliest candidates
 
 PRESETS = {
     "thesis": dict(scan_steps=1000, batches=(1, 8, 64, 1024), repeats=3, settings=SETTINGS,
-                   setting_steps=200, setting_kinds=("vmap1", "unbatched"), variants=True, study=True,
-                   study_steps=1000, study_seeds=8, stride=10, budget_s=300),
+                   loops_batches=(1, 8, 1024), setting_steps=200, setting_kinds=("vmap1", "unbatched"),
+                   variants=True, study=True, study_steps=1000, study_seeds=8, stride=10, budget_s=300),
     # CPU smoke test: one setting's latency, no study (`study tiny` runs a small one).
     "tiny": dict(scan_steps=20, batches=(1,), repeats=2, setting_steps=20,
                  settings=tuple(s for s in SETTINGS if s.name == "newton_1_1"),
-                 setting_kinds=("vmap1",), variants=False, study=False, study_steps=40, study_seeds=1, stride=10,
-                 budget_s=120),
+                 setting_kinds=("vmap1",), variants=False, loops_batches=(1,), study=False, study_steps=40,
+                 study_seeds=1, stride=10, budget_s=120),
 }
 
 
@@ -102,20 +101,6 @@ def project_setting() -> str:
         if (s.iterations, s.ls_iterations, s.opt) == (c.solver_iterations, c.ls_iterations, ()):
             return s.name
     return f"newton_{c.solver_iterations}_{c.ls_iterations}"
-
-
-def unrolled(env: NonStationaryHalfCheetah) -> NonStationaryHalfCheetah:
-    """The same env with its physics substeps unrolled (no scan): same physics, fewer loops."""
-    base = env.base.unwrapped
-    n_frames = int(round(float(base.dt) / float(base.sys.opt.timestep)))
-
-    def pipeline_step(state, action):
-        for _ in range(n_frames):
-            state = mjx_pipeline.step(base.sys, state, action)
-        return state
-
-    base.pipeline_step = pipeline_step
-    return env
 
 
 def actions(steps: int, seeds: int) -> np.ndarray:
@@ -315,6 +300,7 @@ def run(preset: str = "thesis", study_on: bool | None = None, budget_s: float | 
     steps, reps = p["scan_steps"], p["repeats"]
     default = project_setting()
     out = {"device": jax.devices()[0].device_kind, "preset": preset, "project_setting": default,
+           "solver_loops": EnvConfig().solver_loops,
            "scan_steps": steps, "env_step_us": {}, "env_steps_per_s": {}, "env_compile_s": {}}
     env = NonStationaryHalfCheetah(EnvConfig())
     states = reset_states(max(p["batches"]))
@@ -325,14 +311,19 @@ def run(preset: str = "thesis", study_on: bool | None = None, budget_s: float | 
         out["env_step_us"][str(n)], out["env_compile_s"][str(n)] = us, comp
         out["env_steps_per_s"][str(n)] = n * 1e6 / us
         log(f"[bench_env] batch {n}: {us:.1f} us/step (compile {comp:.1f}s)")
-    variants = {"unbatched": (env, one),
-                "unrolled_substeps": (unrolled(NonStationaryHalfCheetah(EnvConfig())), first(1))}
+    variants = {}  # the solver's loops built the other ways (same physics), then one unbatched env
+    for n in p["loops_batches"]:
+        for mode in SOLVER_LOOPS:
+            if mode != EnvConfig().solver_loops:
+                variants[f"loops_{mode}_{n}"] = (NonStationaryHalfCheetah(EnvConfig(solver_loops=mode)), first(n))
+    variants["unbatched_1"] = (env, one)
     for name, (e, st) in variants.items() if p["variants"] else ():
         if deadline.over():
             out.setdefault("skipped", []).append(name)
             continue
-        out[f"env_step_us_{name}_1"], out["env_compile_s"][name] = latency_us(e, st, steps, reps)
-        log(f"[bench_env] {name}: {out[f'env_step_us_{name}_1']:.1f} us/step")
+        out[f"env_step_us_{name}"], out["env_compile_s"][name] = latency_us(e, st, steps, reps)
+        log(f"[bench_env] {name}: {out[f'env_step_us_{name}']:.1f} us/step "
+            f"(compile {out['env_compile_s'][name]:.1f}s)")
 
     latency, unbatched, skipped = {default: out["env_step_us"]["1"]}, {}, []
     for kind in p["setting_kinds"]:  # every setting's vmapped latency first, then unbatched

@@ -45,6 +45,9 @@ from gmbcd_jax.trainer.runner import BatchRun
 PRESETS = {
     "thesis": dict(config_preset="thesis", algorithm="game_mbcd", scenario="drift_leg",
                    seeds=(1, 8, 32), steps=6000, probes=True, budget_s=480),
+    # where the CPU's time goes in `make experiment` at the quick preset (3 algorithms x 2 seeds)
+    "quick": dict(config_preset="quick", algorithm="game_mbcd", scenario="drift_leg",
+                  seeds=(2,), steps=7000, probes=True, budget_s=1800),
     "tiny": dict(config_preset="tiny", algorithm="game_mbcd", scenario="drift_leg",
                  seeds=(1,), steps=400, probes=True, budget_s=180),
 }
@@ -52,9 +55,9 @@ NEVER = 2 ** 30  # a schedule value no run reaches
 SEED_KEYS = ("by_seeds", "run_60k_s", "compile_s", "steps_per_s", "peak_mib")  # dicts by seed count
 
 
-def config(preset: str, algorithm: str | None = None) -> Config:
+def config(preset: str, algorithm: str | None = None, overrides: dict | None = None) -> Config:
     p = PRESETS[preset]
-    return make_config(algorithm or p["algorithm"], p["config_preset"])
+    return make_config(algorithm or p["algorithm"], p["config_preset"], overrides)
 
 
 def schedule_periods(cfg: Config, start: int, end: int) -> list[tuple[int, int, float, int, bool]]:
@@ -263,17 +266,18 @@ def _probes(cfg, out, chunk, state, params, deadline, calibration, log) -> None:
 
 
 def run(preset: str = "thesis", seeds=None, steps: int | None = None, budget_s: float | None = None,
-        algorithm: str | None = None, log=print, on_seed=None) -> dict:
+        algorithm: str | None = None, overrides: dict | None = None, log=print, on_seed=None) -> dict:
     """Every seed count in turn, sharing what is left of the budget with weights 2, 2, 1, 1...
     (the base and the next first); a later one is skipped when its share cannot pay a compile
     and two episodes as long as the base's. `on_seed(result so far)` after each."""
     p = PRESETS[preset]
-    cfg = config(preset, algorithm)
+    cfg = config(preset, algorithm, overrides)
     seeds = tuple(seeds or p["seeds"])
     steps = steps or p["steps"]
     deadline = Deadline(p["budget_s"] if budget_s is None else budget_s)
     out = {"preset": preset, "algorithm": cfg.algorithm, "scenario": p["scenario"],
            "device": jax.devices()[0].device_kind, "window_steps": steps,
+           "solver_loops": cfg.env.solver_loops, "overrides": overrides or {},
            "total_steps": cfg.total_steps, "schedule_total": schedule_counts(cfg, 0, cfg.total_steps),
            **{k: {} for k in SEED_KEYS}}
     base = None

@@ -29,6 +29,7 @@ import traceback
 import jax
 
 from benchmarks import Deadline, bench_env, bench_trainer
+from gmbcd_jax.envs.halfcheetah import SOLVER_LOOPS
 
 PARTS = ("env", "trainer", "peer", "agent", "detection", "models")  # by priority
 BUDGET_S = {  # per part; the trainer's is shared by its seed counts
@@ -133,25 +134,34 @@ def _run_part(name: str, args, budget: float, total: Deadline, res: dict, out_pa
             res["parts"]["trainer"] = bench_trainer.merge(old, new)
             write(res, out_path)
         algorithm = args.algos.split(",")[0] if args.algos else None
+        loops = fastest_loops(res) if args.solver_loops == "auto" else args.solver_loops
         new = bench_trainer.run(args.preset, seeds=args.seeds, steps=args.steps, budget_s=budget,
-                                algorithm=algorithm, on_seed=on_seed)
+                                algorithm=algorithm, on_seed=on_seed,
+                                overrides={"env": {"solver_loops": loops}} if loops else None)
         return bench_trainer.merge(old, new)
     if name == "env":
         return bench_env.run(args.preset, budget_s=budget)
     module = importlib.import_module(f"benchmarks.bench_{name}")
     preset = args.preset
     if preset == "thesis" and args.components == "floors" and name in FLOORS:
-        try:
-            module.PRESETS["thesis_floors"] = FLOORS[name](module.PRESETS["thesis"])
-            preset = "thesis_floors"
-        except KeyError:  # its presets changed shape: run its own
-            pass
+        module.PRESETS["thesis_floors"] = FLOORS[name](module.PRESETS["thesis"])
+        preset = "thesis_floors"
     signal.signal(signal.SIGALRM, _alarm)
     signal.alarm(max(1, int(min(budget + GRACE_S, total.left() - 5))))
     try:
         return module.run(preset)
     finally:
         signal.alarm(0)
+
+
+def fastest_loops(res: dict) -> str | None:
+    """The solver_loops mode of least single-env latency in the env part (None: not measured;
+    an env part without the key predates the option: MJX's own loops)."""
+    env = res["parts"].get("env") if isinstance(res["parts"].get("env"), dict) else {}
+    us = {m: (env.get("env_step_us") or {}).get("1") if m == env.get("solver_loops", "mjx")
+          else env.get(f"env_step_us_loops_{m}_1") for m in SOLVER_LOOPS}
+    us = {m: v for m, v in us.items() if v is not None}
+    return min(us, key=us.get) if us else None
 
 
 def table(res: dict) -> str:
@@ -164,9 +174,13 @@ def table(res: dict) -> str:
            for k, v in (res.get("steps_per_s") or {}).items()}
     rows = [("device", res["device"]), ("jax", res["jax_version"]),
             ("env step us by batch", by(res.get("env_step_us"))),
-            ("env step us unbatched / unrolled substeps",
-             f"{f(env.get('env_step_us_unbatched_1'))} / {f(env.get('env_step_us_unrolled_substeps_1'))}"),
+            ("env step us unbatched", f(env.get("env_step_us_unbatched_1"))),
+            *((f"env step us, solver loops {m}, by batch",
+               by(env.get("env_step_us") if m == env.get("solver_loops", "mjx") else
+                  {k.rsplit("_", 1)[1]: v for k, v in env.items() if k.startswith(f"env_step_us_loops_{m}_")}))
+              for m in SOLVER_LOOPS),
             ("env solver recommended", f"{rec.get('setting')} ({f(rec.get('latency_us'))} us/step)"),
+            ("trainer env.solver_loops", (res["parts"].get("trainer") or {}).get("solver_loops", "-")),
             ("trainer compile s by seeds", by(res.get("compile_s"))),
             ("trainer steps/s phase A/B", by(sps, "{}")),
             ("run 60K s by seeds (projected)", by(res.get("run_60k_s"), "{:.0f}")),
@@ -200,6 +214,8 @@ def main(argv=None) -> dict:
                     help="trainer seed counts, e.g. 1,8,32")
     ap.add_argument("--steps", type=int, default=None, help="trainer window in env steps (thesis 6000)")
     ap.add_argument("--algos", default=None, help="trainer algorithm (default game_mbcd)")
+    ap.add_argument("--solver-loops", default=None, choices=SOLVER_LOOPS + ("auto",),
+                    help="the trainer's env.solver_loops (auto: the env part's fastest; default: the preset's)")
     ap.add_argument("--budget", default="", help="per-part seconds, e.g. trainer=400,env=200")
     ap.add_argument("--total-budget", type=float, default=None,
                     help="seconds for the whole command (thesis: 540, tiny: none); 0 = none")

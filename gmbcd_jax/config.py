@@ -154,7 +154,7 @@ PRESET_DEFAULTS: dict[str, dict] = {
     "thesis": {},
     # CPU-sized: the full schedule of a thesis study, 3 algorithms x 2 seeds, in minutes.
     "quick": {"model": {"n_members": 3, "hidden": [64, 64]},
-              "fit": {"batch_size": 256, "max_epochs": 20, "max_holdout": 1000},
+              "fit": {"batch_size": 256, "max_epochs": 20, "max_holdout": 1000, "max_epoch_rows": 4096},
               "m2ac": {"n_starts": 2000, "horizon": 5},
               "sac": {"hidden": [64, 64], "batch_size": 128},
               "schedule": {"d_sub_size": 2048, "sim_capacity": 20000},
@@ -190,8 +190,8 @@ def make_config(algorithm: str = "game_mbcd", preset: str = "thesis",
 
 
 # quick preset, model-based algorithms: train every QUICK_F_SCALE x F steps (a quarter of the
-# fits, the CPU's main cost) with 1/10 of the SAC steps per env step (2-core CPU, drift_leg,
-# 2 seeds: game_mbcd in 21 minutes).
+# fits, the CPU's main cost) with 1/10 of the SAC steps per env step; with fit.max_epoch_rows
+# (above), drift_leg on a 2-core CPU, 3 algorithms x 2 seeds, took 28.6 minutes (docs/RESULTS.md).
 QUICK_F_SCALE, QUICK_ETA_SCALE = 4, 0.1
 
 

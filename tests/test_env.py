@@ -188,3 +188,42 @@ def test_one_compilation_serves_every_scenario_and_vmap_matches(env):
     rewards = [np.asarray(r) for r, _ in singles.values()]
     assert min(np.abs(x - y).max() for n, x in enumerate(rewards) for y in rewards[n + 1:]) > 0.3
     assert int(singles[(0, 0)][1][15]) == 1 and int(singles[(0, 1)][1][5]) == 0
+
+
+def _primitives(jaxpr) -> set:
+    """Names of the primitives in a jaxpr and in every jaxpr nested in its equations."""
+    out = set()
+    for eqn in jaxpr.eqns:
+        out.add(eqn.primitive.name)
+        for v in eqn.params.values():
+            for j in (v if isinstance(v, (tuple, list)) else (v,)):
+                j = getattr(j, "jaxpr", j)
+                if hasattr(j, "eqns"):
+                    out |= _primitives(j)
+    return out
+
+
+def test_fixed_solver_loops_match_mjx_without_data_dependent_control_flow(env):
+    """solver_loops="scan": MJX's own loops' results bit for bit, with no while loop or
+    conditional left in the step (each one a host round trip on a GPU)."""
+    assert CFG.solver_loops == "mjx"
+    fixed_env = NonStationaryHalfCheetah(EnvConfig(solver_loops="scan"))
+    params = EnvParams.default()
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(7), 3))
+    acts = jax.random.uniform(jax.random.key(8), (STEPS, 3, 6), minval=-1, maxval=1)
+
+    def rollout(e):
+        step = jax.vmap(e.step, in_axes=(0, 0, None))
+        return jax.jit(lambda s, a: jax.lax.scan(lambda s, a: (step(s, a, params)[0],) * 2, s, a)[1].obs)
+    np.testing.assert_array_equal(rollout(fixed_env)(states, acts), rollout(env)(states, acts))
+
+    one = jax.tree.map(lambda x: x[0], states)
+    fixed = _primitives(jax.make_jaxpr(fixed_env.step)(one, acts[0, 0], params).jaxpr)
+    native = _primitives(jax.make_jaxpr(env.step)(one, acts[0, 0], params).jaxpr)
+    assert {"while", "cond"} <= native and not {"while", "cond"} & fixed
+    assert "scan" in fixed
+
+
+def test_solver_loops_is_validated():
+    with pytest.raises(ConfigError, match="env.solver_loops.*mjx"):
+        EnvConfig(solver_loops="fast").validate()

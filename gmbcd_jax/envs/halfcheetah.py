@@ -6,18 +6,26 @@ scaled by `leg_factor`, and `wind` is a constant force (N) along +x on every bod
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from typing import Sequence
 
 import brax.envs
 import jax
 import jax.numpy as jnp
+from brax.mjx import pipeline as mjx_pipeline
 from flax import struct
+from mujoco.mjx._src import solver as mjx_solver
 
 from gmbcd_jax.validation import ConfigError, check_number
 
 OBS_DIM = 17
 ACT_DIM = 6
+# How the constraint solver's loops are built: "mjx" as MJX builds them (a data-dependent while
+# loop over solver iterations, a line search with a conditional per iteration, brax's scan over
+# the physics substeps); "scan" a fixed number of masked iterations (the same results, no
+# data-dependent control flow); "unrolled" the same with every loop unrolled (straight-line code).
+SOLVER_LOOPS = ("mjx", "scan", "unrolled")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,6 +37,7 @@ class EnvConfig:
     ctrl_cost: float = 0.1
     solver_iterations: int = 4
     ls_iterations: int = 4
+    solver_loops: str = "mjx"
     reset_noise_scale: float = 0.1
 
     def validate(self, where: str = "env.") -> None:
@@ -41,6 +50,8 @@ class EnvConfig:
         check_number(f"{where}ctrl_cost", self.ctrl_cost, lo=0)
         check_number(f"{where}solver_iterations", self.solver_iterations, lo=1, integer=True)
         check_number(f"{where}ls_iterations", self.ls_iterations, lo=1, integer=True)
+        if self.solver_loops not in SOLVER_LOOPS:
+            raise ConfigError(f"{where}solver_loops", self.solver_loops, f"must be one of {list(SOLVER_LOOPS)}")
         check_number(f"{where}reset_noise_scale", self.reset_noise_scale, lo=0)
 
 
@@ -76,6 +87,48 @@ def make_base_env(cfg: EnvConfig) -> brax.envs.Env:
     return env
 
 
+class _FixedLoopsLax:
+    """`jax.lax` as MJX's solver sees it under `fixed_solver_loops`."""
+
+    def __init__(self, iterations: int, unroll: bool):
+        self._iterations, self._unroll = iterations, unroll
+
+    def __getattr__(self, name):
+        return getattr(jax.lax, name)
+
+    def while_loop(self, cond_fun, body_fun, init_val):
+        def step(val, _):
+            return self.cond(cond_fun(val), body_fun, lambda v: v, val), None
+        return self.scan(step, init_val, None, length=self._iterations)[0]
+
+    @staticmethod
+    def cond(pred, true_fun, false_fun, *operands):
+        return jax.tree.map(lambda a, b: jnp.where(pred, a, b), true_fun(*operands), false_fun(*operands))
+
+    def scan(self, *args, **kwargs):
+        return jax.lax.scan(*args, **kwargs, unroll=self._unroll)
+
+
+class _FixedLoopsJax:
+    def __init__(self, iterations: int, unroll: bool):
+        self.lax = _FixedLoopsLax(iterations, unroll)
+
+    def __getattr__(self, name):
+        return getattr(jax, name)
+
+
+@contextlib.contextmanager
+def fixed_solver_loops(iterations: int, unroll: bool):
+    """While tracing inside it, MJX's solver runs `iterations` masked iterations (its loop stops
+    at `opt.iterations` too, so results are the same) and its conditionals are selects."""
+    saved = mjx_solver.jax
+    mjx_solver.jax = _FixedLoopsJax(iterations, unroll)
+    try:
+        yield
+    finally:
+        mjx_solver.jax = saved
+
+
 class NonStationaryHalfCheetah:
     """reset(key) -> EnvState; step(state, action, params) -> (EnvState, StepInfo)."""
 
@@ -89,6 +142,7 @@ class NonStationaryHalfCheetah:
         self.dt = float(self.base.dt)
         self._leg_mask = jnp.zeros(ACT_DIM).at[jnp.array(cfg.leg_actuators)].set(1.0)
         self._bodies = jnp.arange(self.base.sys.nbody) > 0  # every body but the world
+        self._n_frames = int(round(self.dt / float(self.base.sys.opt.timestep)))
 
     def reset(self, key: jax.Array) -> EnvState:
         s = self.base.reset(key)
@@ -100,9 +154,19 @@ class NonStationaryHalfCheetah:
     def step(self, state: EnvState, action: jax.Array, params: EnvParams):
         ps0 = state.pipeline_state
         xfrc = jnp.zeros_like(ps0.xfrc_applied).at[:, 0].set(self._bodies * params.wind)
-        ps = self.base.pipeline_step(ps0.replace(xfrc_applied=xfrc), action * self.action_scale(params))
+        ps = self._physics(ps0.replace(xfrc_applied=xfrc), action * self.action_scale(params))
         x_velocity = (ps.qpos[0] - ps0.qpos[0]) / self.dt
         reward = (-jnp.abs(x_velocity - params.target_velocity)
                   - self.cfg.ctrl_cost * jnp.sum(jnp.square(action)))
         obs = jnp.concatenate([ps.qpos[1:], ps.qvel])
         return EnvState(pipeline_state=ps, obs=obs), StepInfo(x_velocity=x_velocity, reward=reward)
+
+    def _physics(self, ps, ctrl):
+        if self.cfg.solver_loops == "mjx":
+            return self.base.pipeline_step(ps, ctrl)
+        with fixed_solver_loops(self.cfg.solver_iterations, unroll=self.cfg.solver_loops == "unrolled"):
+            if self.cfg.solver_loops == "scan":
+                return self.base.pipeline_step(ps, ctrl)
+            for _ in range(self._n_frames):
+                ps = mjx_pipeline.step(self.base.unwrapped.sys, ps, ctrl)
+            return ps

@@ -6,6 +6,9 @@ improved its holdout NLL by more than `min_improvement` (relative) for `patience
 `max_epochs`. As in MBPO a member's reference NLL moves only on such an improvement, so slow
 steady progress still adds up; improvements are relative to |reference| (NLL can be negative).
 Each member returns its parameters of least holdout NLL over all epochs, the warm start included.
+An epoch visits every training row, or, past `max_epoch_rows` of them, that many uniform draws:
+bounded work per fit as D grows (the quick preset's all-data CUSUM fit; the thesis preset visits
+every row).
 
 Data come as R rows (R static) with a validity mask, so one compiled `fit` serves D_sub
 (`d_sub(buf, M)`) and all of D (`all_valid(buf)`); rows outside the mask never reach any
@@ -54,6 +57,7 @@ class FitConfig:
     bootstrap: bool = True        # each member trains on its own resample of the training rows
     logvar_penalty: float = 0.01  # weight of sum(max_logvar) - sum(min_logvar)
     scan_batches: int = 16        # minibatches per static inner scan; 0 = a whole epoch
+    max_epoch_rows: int = 0       # training rows an epoch visits (uniform draws past it); 0 = all
 
     def validate(self, where: str = "fit.") -> None:
         check_number(f"{where}lr", self.lr, lo=0, lo_open=True)
@@ -68,6 +72,7 @@ class FitConfig:
             raise ConfigError(f"{where}bootstrap", self.bootstrap, "must be true or false")
         check_number(f"{where}logvar_penalty", self.logvar_penalty, lo=0)
         check_number(f"{where}scan_batches", self.scan_batches, lo=0, integer=True)
+        check_number(f"{where}max_epoch_rows", self.max_epoch_rows, lo=0, integer=True)
 
     def split_sizes(self, n):
         """(holdout rows, training rows) for n valid rows; works on ints and traced arrays.
@@ -152,7 +157,8 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
         rows = mask.shape[0]
         hold_cap, train_cap = fit_cfg.split_sizes(rows)          # static bounds
         train_cap = max(train_cap, 1)
-        n_steps = -(-train_cap // bs)                             # minibatches of a full epoch
+        epoch_cap = min(train_cap, fit_cfg.max_epoch_rows or train_cap)
+        n_steps = -(-epoch_cap // bs)                             # minibatches of a full epoch
         chunk = n_steps if fit_cfg.scan_batches == 0 else min(fit_cfg.scan_batches, n_steps)
         n_chunks_cap = -(-n_steps // chunk)
 
@@ -185,10 +191,10 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
         else:
             members_pos = jnp.broadcast_to(train_pos, (n_mem, train_cap))
         in_epoch = jnp.arange(train_cap) < n_train
-        pad = n_chunks_cap * chunk * bs - train_cap
-        step_w = (jnp.arange(n_chunks_cap * chunk * bs) < n_train).astype(x.dtype)
+        n_epoch = jnp.minimum(n_train, epoch_cap)                 # rows each epoch trains on
+        step_w = (jnp.arange(n_chunks_cap * chunk * bs) < n_epoch).astype(x.dtype)
         step_w = step_w.reshape(n_chunks_cap * chunk, bs)
-        n_chunks = (-(-n_train // bs) + chunk - 1) // chunk
+        n_chunks = (-(-n_epoch // bs) + chunk - 1) // chunk
 
         def sgd_step(carry, inp):
             params, opt_state, nll_sum = carry
@@ -200,11 +206,20 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
             opt_state = _select(active, new_opt, opt_state)
             return (params, opt_state, nll_sum + nll * w.sum()), None
 
+        def epoch_rows(key):
+            """[N, epoch_cap] positions into members_pos: every training row in random order
+            (past n_train: padding), or, with more rows than max_epoch_rows, uniform draws."""
+            perm = _random_order(key, jnp.broadcast_to(in_epoch[:epoch_cap], (n_mem, epoch_cap)))
+            if epoch_cap == train_cap:
+                return perm
+            draws = jax.random.randint(jax.random.fold_in(key, 1), (n_mem, epoch_cap), 0, jnp.maximum(n_train, 1))
+            return jnp.where(n_train <= epoch_cap, perm, draws)
+
         def epoch(c):
-            perm = _random_order(jax.random.fold_in(k_loop, c["epoch"]),
-                                 jnp.broadcast_to(in_epoch, (n_mem, train_cap)))
+            perm = epoch_rows(jax.random.fold_in(k_loop, c["epoch"]))
             pos = jnp.take_along_axis(members_pos, perm, axis=1)
-            pos = jnp.pad(pos, ((0, 0), (0, pad))).reshape(n_mem, -1, bs).swapaxes(0, 1)
+            pos = jnp.pad(pos, ((0, 0), (0, n_chunks_cap * chunk * bs - epoch_cap)))
+            pos = pos.reshape(n_mem, -1, bs).swapaxes(0, 1)
             carry = (c["params"], c["opt"], jnp.zeros(n_mem))
 
             def run_chunk(i, carry):
@@ -226,7 +241,7 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
                 best=jnp.where(better, h, c["best"]), ref=jnp.where(significant, h, c["ref"]),
                 since=jnp.where(significant.any(), 0, c["since"] + 1),
                 history=c["history"].at[c["epoch"] + 1].set(h),
-                train=nll_sum / jnp.maximum(n_train, 1))
+                train=nll_sum / jnp.maximum(n_epoch, 1))
 
         def running(c):
             return (c["epoch"] < fit_cfg.max_epochs) & (c["since"] < fit_cfg.patience) & (n_train > 0)
