@@ -187,6 +187,9 @@ def test_suite_runs_its_studies_as_one_batch_and_writes_each_study(tmp_path):
     assert cli_main(["experiment", str(suite), "--preset", "tiny", "--seeds", "1", "--out", str(out),
                      "--no-progress"]) == 0
     assert (out / "suite" / "batch0" / "game_mbcd" / "checkpoints").is_dir()  # one batch of 2 runs
+    batch_cfg = json.loads((out / "suite" / "batch0" / "game_mbcd" / "config.json").read_text())
+    for name in ("two_contexts", "one_context"):  # each study has the config its runs ran with
+        assert json.loads((out / name / "game_mbcd" / "config.json").read_text()) == batch_cfg
     truth = {}
     for name in ("two_contexts", "one_context"):
         d = out / name

@@ -152,7 +152,8 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
         print(f"[gmbcd_jax] nothing to resume in {out_dir}: starting from scratch")
     writer = MetricsWriter(run_dirs or [out_dir] * len(batch.seeds), label, batch.seeds, cfg)
     writer.truncate(start)
-    _write_json(os.path.join(out_dir, "config.json"), to_dict(cfg))
+    for d in dict.fromkeys([out_dir, *writer.runs]):  # the batch's and each run's directory
+        _write_json(os.path.join(d, "config.json"), to_dict(cfg))
 
     total, ep_len, n_runs = cfg.n_episodes, cfg.episode_length, len(batch.seeds)
     bar = tqdm(total=cfg.total_steps, initial=start * ep_len, unit="step", disable=not progress,
