@@ -33,7 +33,8 @@ import numpy as np
 from mujoco import mjx
 
 from benchmarks import Deadline, aot_compile, timed
-from gmbcd_jax.envs.halfcheetah import ACT_DIM, SOLVER_LOOPS, EnvConfig, EnvParams, EnvState, NonStationaryHalfCheetah
+from gmbcd_jax.envs.halfcheetah import (ACT_DIM, SOLVER_LOOPS, EnvConfig, EnvParams, EnvState,
+                                        NonStationaryHalfCheetah)
 
 STUDY_JSON = os.path.join(os.path.dirname(__file__), "env_solver.json")  # tracked: travels
 FAMILIES = ("smooth", "uniform", "gait", "bang", "hold")
@@ -315,7 +316,8 @@ def run(preset: str = "thesis", study_on: bool | None = None, budget_s: float | 
     for n in p["loops_batches"]:
         for mode in SOLVER_LOOPS:
             if mode != EnvConfig().solver_loops:
-                variants[f"loops_{mode}_{n}"] = (NonStationaryHalfCheetah(EnvConfig(solver_loops=mode)), first(n))
+                env_m = NonStationaryHalfCheetah(EnvConfig(solver_loops=mode))
+                variants[f"loops_{mode}_{n}"] = (env_m, first(n))
     variants["unbatched_1"] = (env, one)
     for name, (e, st) in variants.items() if p["variants"] else ():
         if deadline.over():

@@ -293,13 +293,15 @@ def test_max_epoch_rows_bounds_each_epoch_and_still_converges(fit, data, init):
     no weight by more than two Adam steps (~lr each), a whole epoch of 25 does; a cap at or above
     the training rows changes nothing; with a cap of 5 minibatches (a fifth of an epoch, patience
     five times as long) the fit still reaches the noise entropy."""
-    capped = lambda rows, **kw: jax.jit(make_fit(CFG, dataclasses.replace(FIT_CFG, max_epoch_rows=rows, **kw)))
+    capped = lambda rows, **kw: jax.jit(make_fit(CFG, dataclasses.replace(FIT_CFG, max_epoch_rows=rows,
+                                                                           **kw)))
     moved = lambda st: max(float(np.abs(np.asarray(a) - np.asarray(b)).max())
                            for a, b in zip(jax.tree.leaves(st.params), jax.tree.leaves(init.params)))
     one_epoch = jnp.ones(ROWS, bool)
     assert moved(capped(64, max_epochs=1)(jax.random.key(6), init, data, one_epoch)[0]) <= 2.05 * FIT_CFG.lr
     assert moved(capped(0, max_epochs=1)(jax.random.key(6), init, data, one_epoch)[0]) > 4 * FIT_CFG.lr
-    a, b = fit(jax.random.key(4), init, data, one_epoch), capped(800)(jax.random.key(4), init, data, one_epoch)
+    a = fit(jax.random.key(4), init, data, one_epoch)
+    b = capped(800)(jax.random.key(4), init, data, one_epoch)
     for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(u, v)
     state, info = capped(160, patience=5 * FIT_CFG.patience, max_epochs=1500)(jax.random.key(1), init, data,

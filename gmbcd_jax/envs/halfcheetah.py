@@ -51,7 +51,8 @@ class EnvConfig:
         check_number(f"{where}solver_iterations", self.solver_iterations, lo=1, integer=True)
         check_number(f"{where}ls_iterations", self.ls_iterations, lo=1, integer=True)
         if self.solver_loops not in SOLVER_LOOPS:
-            raise ConfigError(f"{where}solver_loops", self.solver_loops, f"must be one of {list(SOLVER_LOOPS)}")
+            raise ConfigError(f"{where}solver_loops", self.solver_loops,
+                              f"must be one of {list(SOLVER_LOOPS)}")
         check_number(f"{where}reset_noise_scale", self.reset_noise_scale, lo=0)
 
 

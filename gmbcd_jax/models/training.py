@@ -212,7 +212,8 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
             perm = _random_order(key, jnp.broadcast_to(in_epoch[:epoch_cap], (n_mem, epoch_cap)))
             if epoch_cap == train_cap:
                 return perm
-            draws = jax.random.randint(jax.random.fold_in(key, 1), (n_mem, epoch_cap), 0, jnp.maximum(n_train, 1))
+            draws = jax.random.randint(jax.random.fold_in(key, 1), (n_mem, epoch_cap), 0,
+                                       jnp.maximum(n_train, 1))
             return jnp.where(n_train <= epoch_cap, perm, draws)
 
         def epoch(c):
