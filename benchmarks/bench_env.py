@@ -300,10 +300,10 @@ def run(preset: str = "thesis", study_on: bool | None = None, budget_s: float | 
     study_on = p["study"] and jax.default_backend() == "cpu" if study_on is None else study_on
     steps, reps = p["scan_steps"], p["repeats"]
     default = project_setting()
-    out = {"device": jax.devices()[0].device_kind, "preset": preset, "project_setting": default,
-           "solver_loops": EnvConfig().solver_loops,
-           "scan_steps": steps, "env_step_us": {}, "env_steps_per_s": {}, "env_compile_s": {}}
     env = NonStationaryHalfCheetah(EnvConfig())
+    out = {"device": jax.devices()[0].device_kind, "preset": preset, "project_setting": default,
+           "solver_loops": env.cfg.solver_loops,
+           "scan_steps": steps, "env_step_us": {}, "env_steps_per_s": {}, "env_compile_s": {}}
     states = reset_states(max(p["batches"]))
     first = lambda n: jax.tree.map(lambda x: x[:n], states)
     one = jax.tree.map(lambda x: x[0], states)
@@ -315,7 +315,7 @@ def run(preset: str = "thesis", study_on: bool | None = None, budget_s: float | 
     variants = {}  # the solver's loops built the other ways (same physics), then one unbatched env
     for n in p["loops_batches"]:
         for mode in SOLVER_LOOPS:
-            if mode != EnvConfig().solver_loops:
+            if mode != env.cfg.solver_loops:
                 env_m = NonStationaryHalfCheetah(EnvConfig(solver_loops=mode))
                 variants[f"loops_{mode}_{n}"] = (env_m, first(n))
     variants["unbatched_1"] = (env, one)

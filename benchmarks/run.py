@@ -77,10 +77,16 @@ def _load(path: str, preset: str, device: str) -> dict:
     return old
 
 
+def _part(res: dict, name: str) -> dict:
+    """A part's results ({} when it is missing or failed)."""
+    part = res["parts"].get(name)
+    return part if isinstance(part, dict) else {}
+
+
 def summarize(res: dict) -> dict:
     """The headline keys, computed from the raw parts present."""
     parts = res["parts"]
-    env, tr, peer = (parts.get(k) if isinstance(parts.get(k), dict) else {} for k in ("env", "trainer", "peer"))
+    env, tr, peer = (_part(res, k) for k in ("env", "trainer", "peer"))
     out = {"env_step_us": env.get("env_step_us"),
            "env_solver_recommended": env.get("recommended"),
            "run_60k_s": tr.get("run_60k_s"), "compile_s": tr.get("compile_s"),
@@ -154,13 +160,18 @@ def _run_part(name: str, args, budget: float, total: Deadline, res: dict, out_pa
         signal.alarm(0)
 
 
+def loops_us(env: dict) -> dict:
+    """{solver_loops mode: {batch: us per env step}} from the env part: the default mode's are its
+    `env_step_us` (an env part without `solver_loops` predates the option: MJX's own loops)."""
+    default = env.get("solver_loops", "mjx")
+    return {m: dict(env.get("env_step_us") or {}) if m == default else
+            {k.rsplit("_", 1)[1]: v for k, v in env.items() if k.startswith(f"env_step_us_loops_{m}_")}
+            for m in SOLVER_LOOPS}
+
+
 def fastest_loops(res: dict) -> str | None:
-    """The solver_loops mode of least single-env latency in the env part (None: not measured;
-    an env part without the key predates the option: MJX's own loops)."""
-    env = res["parts"].get("env") if isinstance(res["parts"].get("env"), dict) else {}
-    us = {m: (env.get("env_step_us") or {}).get("1") if m == env.get("solver_loops", "mjx")
-          else env.get(f"env_step_us_loops_{m}_1") for m in SOLVER_LOOPS}
-    us = {m: v for m, v in us.items() if v is not None}
+    """The solver_loops mode of least single-env latency in the env part (None: not measured)."""
+    us = {m: by_batch["1"] for m, by_batch in loops_us(_part(res, "env")).items() if "1" in by_batch}
     return min(us, key=us.get) if us else None
 
 
@@ -168,17 +179,14 @@ def table(res: dict) -> str:
     f = lambda v, fmt="{:.1f}": "-" if v is None else (fmt.format(v) if isinstance(v, (int, float)) else str(v))
     by = lambda d, fmt="{:.1f}": "  ".join(f"{k}: {f(v, fmt)}" for k, v in (d or {}).items()) or "-"
     rec = res.get("env_solver_recommended") or {}
-    env = res["parts"].get("env") if isinstance(res["parts"].get("env"), dict) else {}
+    env = _part(res, "env")
     peer = res.get("peer") or {}
     sps = {k: "/".join(f(v.get(ph), "{:.0f}") for ph in ("phase_a", "phase_b"))
            for k, v in (res.get("steps_per_s") or {}).items()}
     rows = [("device", res["device"]), ("jax", res["jax_version"]),
             ("env step us by batch", by(res.get("env_step_us"))),
             ("env step us unbatched", f(env.get("env_step_us_unbatched_1"))),
-            *((f"env step us, solver loops {m}, by batch",
-               by(env.get("env_step_us") if m == env.get("solver_loops", "mjx") else
-                  {k.rsplit("_", 1)[1]: v for k, v in env.items() if k.startswith(f"env_step_us_loops_{m}_")}))
-              for m in SOLVER_LOOPS),
+            *((f"env step us, solver loops {m}, by batch", by(us)) for m, us in loops_us(env).items()),
             ("env solver recommended", f"{rec.get('setting')} ({f(rec.get('latency_us'))} us/step)"),
             ("trainer env.solver_loops", (res["parts"].get("trainer") or {}).get("solver_loops", "-")),
             ("trainer compile s by seeds", by(res.get("compile_s"))),

@@ -289,7 +289,7 @@ def test_epoch_layout_does_not_change_training(fit, data, init):
 
 
 def test_max_epoch_rows_bounds_each_epoch_and_still_converges(fit, data, init):
-    """An epoch of a fresh random max_epoch_rows of the training rows: 2 minibatches of 32 move
+    """An epoch of max_epoch_rows uniform draws of the training rows: 2 minibatches of 32 move
     no weight by more than two Adam steps (~lr each), a whole epoch of 25 does; a cap at or above
     the training rows changes nothing; with a cap of 5 minibatches (a fifth of an epoch, patience
     five times as long) the fit still reaches the noise entropy."""
