@@ -3,7 +3,8 @@
 (a) Latency: microseconds per env step inside one jitted `lax.scan` of `scan_steps` steps, at the
 project's EnvConfig, for vmapped batches of 1, 8, 64 and 1024 envs (the trainer always vmaps
 over runs, so "1" is a vmapped batch of one), for one unbatched env, and with the solver's loops
-built each other way (`EnvConfig.solver_loops`: MJX's own, fixed masked scans, unrolled).
+built each other way (`EnvConfig.solver_loops`: MJX's own, fixed masked scans, unrolled), and
+with the other physics (`EnvConfig.physics`: MJX, or MuJoCo's C engine on the host) by batch.
 (b) Solver settings (Newton/CG iterations, line-search iterations, tolerance): each one's
 single-env latency and, in the study (on by default off a GPU), its physics against brax's
 default (4, 50): free rollouts of `study_steps` steps from `study_seeds` reset states under five
@@ -33,8 +34,8 @@ import numpy as np
 from mujoco import mjx
 
 from benchmarks import Deadline, aot_compile, timed
-from gmbcd_jax.envs.halfcheetah import (ACT_DIM, SOLVER_LOOPS, EnvConfig, EnvParams, EnvState,
-                                        NonStationaryHalfCheetah)
+from gmbcd_jax.envs.halfcheetah import (ACT_DIM, PHYSICS, SOLVER_LOOPS, EnvConfig, EnvParams,
+                                        EnvState, NonStationaryHalfCheetah)
 
 STUDY_JSON = os.path.join(os.path.dirname(__file__), "env_solver.json")  # tracked: travels
 FAMILIES = ("smooth", "uniform", "gait", "bang", "hold")
@@ -52,10 +53,11 @@ class Setting:
     iterations: int
     ls_iterations: int
     opt: tuple = ()  # further (sys.opt field, value) pairs
+    physics: str = "mjx"
 
     def env(self) -> NonStationaryHalfCheetah:
         env = NonStationaryHalfCheetah(EnvConfig(solver_iterations=self.iterations,
-                                                 ls_iterations=self.ls_iterations))
+                                                 ls_iterations=self.ls_iterations, physics=self.physics))
         if self.opt:
             base = env.base.unwrapped
             base.sys = base.sys.tree_replace({f"opt.{k}": v for k, v in self.opt})
@@ -65,6 +67,7 @@ class Setting:
 REFERENCE = Setting("newton_4_50", 4, 50)  # brax's default
 SETTINGS = (  # in the order their latency is measured (the likeliest candidates first)
     Setting("newton_4_4", 4, 4),
+    Setting("mujoco_c_4_4", 4, 4, physics="mujoco_c"),  # MuJoCo's C engine on the host
     Setting("newton_4_3", 4, 3),
     REFERENCE,
     Setting("newton_4_2", 4, 2),
@@ -85,12 +88,14 @@ SETTINGS = (  # in the order their latency is measured (the likeliest candidates
 
 PRESETS = {
     "thesis": dict(scan_steps=1000, batches=(1, 8, 64, 1024), repeats=3, settings=SETTINGS,
-                   loops_batches=(1, 8, 1024), setting_steps=200, setting_kinds=("vmap1", "unbatched"),
+                   loops_batches=(1, 8, 1024), loops_modes=SOLVER_LOOPS, setting_steps=200,
+                   setting_kinds=("vmap1", "unbatched"),
                    variants=True, study=True, study_steps=1000, study_seeds=8, stride=10, budget_s=300),
     # CPU smoke test: one setting's latency, no study (`study tiny` runs a small one).
     "tiny": dict(scan_steps=20, batches=(1,), repeats=2, setting_steps=20,
                  settings=tuple(s for s in SETTINGS if s.name == "newton_1_1"),
-                 setting_kinds=("vmap1",), variants=False, loops_batches=(1,), study=False, study_steps=40,
+                 setting_kinds=("vmap1",), variants=False, loops_batches=(1,), loops_modes=SOLVER_LOOPS,
+                 study=False, study_steps=40,
                  study_seeds=1, stride=10, budget_s=120),
 }
 
@@ -99,7 +104,8 @@ def project_setting() -> str:
     """Name of the SETTINGS entry equal to the project's default EnvConfig (or a new name)."""
     c = EnvConfig()
     for s in SETTINGS:
-        if (s.iterations, s.ls_iterations, s.opt) == (c.solver_iterations, c.ls_iterations, ()):
+        if (s.iterations, s.ls_iterations, s.opt, s.physics) == (c.solver_iterations, c.ls_iterations,
+                                                                 (), c.physics):
             return s.name
     return f"newton_{c.solver_iterations}_{c.ls_iterations}"
 
@@ -151,6 +157,7 @@ def latency_us(env, state, steps: int, repeats: int) -> tuple[float, float]:
     EnvStates, or one unbatched EnvState)."""
     batched = state.obs.ndim == 2
     n = state.obs.shape[0] if batched else 1
+    state = state.replace(pipeline_state=env.physics_state(state.pipeline_state))
     acts = actions(steps, 1)[:, :1]
     acts = jnp.asarray(np.tile(acts, (1, n, 1)) if batched else acts[:, 0])
     compiled, lower_s, compile_s = aot_compile(_scan_fn(env, batched), state, acts)
@@ -172,6 +179,7 @@ def _study_fn(env: NonStationaryHalfCheetah, stride: int):
     params = EnvParams.default()
 
     def rollout(state, acts):  # one rollout: acts [T, 6]
+        state = state.replace(pipeline_state=env.physics_state(state.pipeline_state))
         def block(s, a_blk):
             def f(s, a):
                 s, info = env.step(s, a, params)
@@ -182,7 +190,7 @@ def _study_fn(env: NonStationaryHalfCheetah, stride: int):
         return obs.reshape(acts.shape[0], -1), rew.reshape(-1), snaps
 
     def one_step(snap, act):
-        s, info = env.step(EnvState(pipeline_state=snap, obs=jnp.zeros(17)), act, params)
+        s, info = env.step(EnvState(pipeline_state=env.physics_state(snap), obs=jnp.zeros(17)), act, params)
         return s.obs, info.reward
 
     def run(states, acts, snaps, acts0):
@@ -302,7 +310,7 @@ def run(preset: str = "thesis", study_on: bool | None = None, budget_s: float | 
     default = project_setting()
     env = NonStationaryHalfCheetah(EnvConfig())
     out = {"device": jax.devices()[0].device_kind, "preset": preset, "project_setting": default,
-           "solver_loops": env.cfg.solver_loops,
+           "solver_loops": env.cfg.solver_loops, "physics": env.cfg.physics,
            "scan_steps": steps, "env_step_us": {}, "env_steps_per_s": {}, "env_compile_s": {}}
     states = reset_states(max(p["batches"]))
     first = lambda n: jax.tree.map(lambda x: x[:n], states)
@@ -312,9 +320,12 @@ def run(preset: str = "thesis", study_on: bool | None = None, budget_s: float | 
         out["env_step_us"][str(n)], out["env_compile_s"][str(n)] = us, comp
         out["env_steps_per_s"][str(n)] = n * 1e6 / us
         log(f"[bench_env] batch {n}: {us:.1f} us/step (compile {comp:.1f}s)")
-    variants = {}  # the solver's loops built the other ways (same physics), then one unbatched env
+    # the other physics at every batch, the solver's loops built the other ways (same physics),
+    # then one unbatched env
+    variants = {f"physics_{ph}_{n}": (NonStationaryHalfCheetah(EnvConfig(physics=ph)), first(n))
+                for ph in PHYSICS if ph != env.cfg.physics for n in p["batches"]}
     for n in p["loops_batches"]:
-        for mode in SOLVER_LOOPS:
+        for mode in p["loops_modes"]:
             if mode != env.cfg.solver_loops:
                 env_m = NonStationaryHalfCheetah(EnvConfig(solver_loops=mode))
                 variants[f"loops_{mode}_{n}"] = (env_m, first(n))

@@ -9,6 +9,7 @@ measured: `MBPO_STATUS` says why.
 """
 from __future__ import annotations
 
+import functools
 import json
 import statistics
 import sys
@@ -82,9 +83,11 @@ def sb3(p: dict, log=print) -> dict:
     return out
 
 
-def project_sac(p: dict, log=print) -> dict:
-    """The project's `sac` at F = 50, eta = 20, one seed: seconds per 1000 env steps."""
-    cfg = make_config("sac", p["config_preset"], {"schedule": {"f_values": [50], "eta_values": [20]}})
+def project_sac(p: dict, log=print, env: dict | None = None) -> dict:
+    """The project's `sac` at F = 50, eta = 20, one seed: seconds per 1000 env steps (`env`:
+    EnvConfig overrides)."""
+    cfg = make_config("sac", p["config_preset"], {"schedule": {"f_values": [50], "eta_values": [20]},
+                                                  "env": env or {}})
     batch = BatchRun(cfg, builtin("stationary", cfg.total_steps), [0])
     state = batch.init()
     compiled, lower_s, compile_s = aot_compile(batch.chunk(1), state, batch.params)
@@ -96,18 +99,19 @@ def project_sac(p: dict, log=print) -> dict:
         times.append(time.perf_counter() - t0)
     per_1000 = statistics.median(times[1:]) * 1000 / cfg.episode_length
     log(f"[bench_peer] project sac: {per_1000:.1f} s per 1000 steps")
-    return {"sac_s_per_1000_steps": per_1000, "sac_compile_s": lower_s + compile_s,
+    return {"sac_s_per_1000_steps": per_1000, "sac_compile_s": lower_s + compile_s, "sac_env": env or {},
             "sac_updates_per_episode": updates, "sac_episode_s": times}
 
 
-def run(preset: str = "thesis", log=print) -> dict:
+def run(preset: str = "thesis", log=print, env: dict | None = None) -> dict:
+    """SB3's figures, and the project sac's with `env` (EnvConfig overrides)."""
     p = PRESETS[preset]
     out = {"preset": preset, "device": jax.devices()[0].device_kind}
-    for part in (sb3, project_sac):  # one failing leaves the other
+    for part in (sb3, functools.partial(project_sac, env=env)):  # one failing leaves the other
         try:
             out.update(part(p, log))
         except Exception as e:
-            out[part.__name__] = f"failed: {type(e).__name__}: {e}"[:1000]
+            out[getattr(part, "func", part).__name__] = f"failed: {type(e).__name__}: {e}"[:1000]
     out["mbpo"] = MBPO_STATUS
     return out
 

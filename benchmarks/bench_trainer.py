@@ -277,7 +277,7 @@ def run(preset: str = "thesis", seeds=None, steps: int | None = None, budget_s: 
     deadline = Deadline(p["budget_s"] if budget_s is None else budget_s)
     out = {"preset": preset, "algorithm": cfg.algorithm, "scenario": p["scenario"],
            "device": jax.devices()[0].device_kind, "window_steps": steps,
-           "solver_loops": cfg.env.solver_loops, "overrides": overrides or {},
+           "solver_loops": cfg.env.solver_loops, "physics": cfg.env.physics, "overrides": overrides or {},
            "total_steps": cfg.total_steps, "schedule_total": schedule_counts(cfg, 0, cfg.total_steps),
            **{k: {} for k in SEED_KEYS}}
     base = None
@@ -319,6 +319,17 @@ def merge(acc: dict, new: dict) -> dict:
     return out
 
 
+def trainer_env_us(parts: dict) -> float | None:
+    """The env part's single-env latency with the trainer part's env options (physics, solver
+    loops); None if the env part did not measure them."""
+    env, tr = parts["env"], parts.get("trainer") if isinstance(parts.get("trainer"), dict) else {}
+    for key, kind in (("physics", "physics"), ("solver_loops", "loops")):
+        mode = tr.get(key, "mjx")
+        if mode != env.get(key, "mjx"):
+            return env.get(f"env_step_us_{kind}_{mode}_1")
+    return env["env_step_us"]["1"]
+
+
 def floor_sum_60k(parts: dict, preset: str = "thesis") -> dict:
     """Sum of the component floors over a whole run (one seed, one context) from the figures of
     bench_env, bench_detection, bench_models and bench_agent: every step's env step and
@@ -334,9 +345,11 @@ def floor_sum_60k(parts: dict, preset: str = "thesis") -> dict:
                   if k.startswith("fit_") and k.endswith("_warm_s") and k.split("_")[1].isdigit())
     if len(fits) < 2:
         missing.append("models: two fit_<rows>_warm_s figures")
+    if not missing and trainer_env_us(parts) is None:
+        missing.append("env: the single-env latency with the trainer's env options")
     if missing:
         return {"floor_sum_60k_s": None, "floor_missing": missing}
-    env_us = parts["env"]["env_step_us"]["1"]
+    env_us = trainer_env_us(parts)
     det_us = parts["detection"]["detect_and_record_us_seeds1"]
     roll_s = parts["agent"]["rollout_ms_default"] / 1e3
     sac_s = parts["agent"]["sac_train_us_per_update_1seed"] / 1e6

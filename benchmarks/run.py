@@ -29,7 +29,7 @@ import traceback
 import jax
 
 from benchmarks import Deadline, bench_env, bench_trainer
-from gmbcd_jax.envs.halfcheetah import SOLVER_LOOPS
+from gmbcd_jax.envs.halfcheetah import PHYSICS, SOLVER_LOOPS
 
 PARTS = ("env", "trainer", "peer", "agent", "detection", "models")  # by priority
 BUDGET_S = {  # per part; the trainer's is shared by its seed counts
@@ -87,7 +87,7 @@ def summarize(res: dict) -> dict:
     """The headline keys, computed from the raw parts present."""
     parts = res["parts"]
     env, tr, peer = (_part(res, k) for k in ("env", "trainer", "peer"))
-    out = {"env_step_us": env.get("env_step_us"),
+    out = {"env_step_us": env.get("env_step_us"), "env_step_us_by_physics": variant_us(env, "physics"),
            "env_solver_recommended": env.get("recommended"),
            "run_60k_s": tr.get("run_60k_s"), "compile_s": tr.get("compile_s"),
            "run_60k_no_compile_s": {k: v.get("run_60k_s", v.get("run_60k_flat_s")) - v["compile_s"] - v["init_s"]
@@ -140,13 +140,14 @@ def _run_part(name: str, args, budget: float, total: Deadline, res: dict, out_pa
             res["parts"]["trainer"] = bench_trainer.merge(old, new)
             write(res, out_path)
         algorithm = args.algos.split(",")[0] if args.algos else None
-        loops = fastest_loops(res) if args.solver_loops == "auto" else args.solver_loops
+        env = env_overrides(args, res)
         new = bench_trainer.run(args.preset, seeds=args.seeds, steps=args.steps, budget_s=budget,
                                 algorithm=algorithm, on_seed=on_seed,
-                                overrides={"env": {"solver_loops": loops}} if loops else None)
+                                overrides={"env": env} if env else None)
         return bench_trainer.merge(old, new)
     if name == "env":
-        return bench_env.run(args.preset, budget_s=budget)
+        return bench_env.run(args.preset, budget_s=budget,
+                             **({"loops_modes": tuple(args.env_loops.split(","))} if args.env_loops else {}))
     module = importlib.import_module(f"benchmarks.bench_{name}")
     preset = args.preset
     if preset == "thesis" and args.components == "floors" and name in FLOORS:
@@ -155,24 +156,42 @@ def _run_part(name: str, args, budget: float, total: Deadline, res: dict, out_pa
     signal.signal(signal.SIGALRM, _alarm)
     signal.alarm(max(1, int(min(budget + GRACE_S, total.left() - 5))))
     try:
-        return module.run(preset)
+        return module.run(preset, **({"env": env_overrides(args, res)} if name == "peer" else {}))
     finally:
         signal.alarm(0)
 
 
-def loops_us(env: dict) -> dict:
-    """{solver_loops mode: {batch: us per env step}} from the env part: the default mode's are its
-    `env_step_us` (an env part without `solver_loops` predates the option: MJX's own loops)."""
-    default = env.get("solver_loops", "mjx")
+VARIANTS = {"loops": ("solver_loops", SOLVER_LOOPS), "physics": ("physics", PHYSICS)}
+
+
+def variant_us(env: dict, kind: str) -> dict:
+    """{mode: {batch: us per env step}} of an env option (kind "loops": `solver_loops`, "physics")
+    from the env part: the default mode's are its `env_step_us` (an env part without the option's
+    key predates it: "mjx")."""
+    key, modes = VARIANTS[kind]
+    default = env.get(key, "mjx")
     return {m: dict(env.get("env_step_us") or {}) if m == default else
-            {k.rsplit("_", 1)[1]: v for k, v in env.items() if k.startswith(f"env_step_us_loops_{m}_")}
-            for m in SOLVER_LOOPS}
+            {k.rsplit("_", 1)[1]: v for k, v in env.items() if k.startswith(f"env_step_us_{kind}_{m}_")}
+            for m in modes}
 
 
-def fastest_loops(res: dict) -> str | None:
-    """The solver_loops mode of least single-env latency in the env part (None: not measured)."""
-    us = {m: by_batch["1"] for m, by_batch in loops_us(_part(res, "env")).items() if "1" in by_batch}
+def fastest(res: dict, kind: str) -> str | None:
+    """The mode of an env option with the least single-env latency in the env part (None: not
+    measured)."""
+    us = {m: by_batch["1"] for m, by_batch in variant_us(_part(res, "env"), kind).items() if "1" in by_batch}
     return min(us, key=us.get) if us else None
+
+
+def env_overrides(args, res: dict) -> dict:
+    """The trainer's and the peer's env options from --solver-loops and --physics ("auto": the
+    env part's fastest)."""
+    out = {}
+    for kind, (key, _) in VARIANTS.items():
+        value = getattr(args, key)
+        value = fastest(res, kind) if value == "auto" else value
+        if value:
+            out[key] = value
+    return out
 
 
 def table(res: dict) -> str:
@@ -186,9 +205,11 @@ def table(res: dict) -> str:
     rows = [("device", res["device"]), ("jax", res["jax_version"]),
             ("env step us by batch", by(res.get("env_step_us"))),
             ("env step us unbatched", f(env.get("env_step_us_unbatched_1"))),
-            *((f"env step us, solver loops {m}, by batch", by(us)) for m, us in loops_us(env).items()),
+            *((f"env step us, {kind} {m}, by batch", by(us))
+              for kind in VARIANTS for m, us in variant_us(env, kind).items()),
             ("env solver recommended", f"{rec.get('setting')} ({f(rec.get('latency_us'))} us/step)"),
-            ("trainer env.solver_loops", (res["parts"].get("trainer") or {}).get("solver_loops", "-")),
+            *((f"trainer env.{key}", (res["parts"].get("trainer") or {}).get(key, "-"))
+              for key, _ in VARIANTS.values()),
             ("trainer compile s by seeds", by(res.get("compile_s"))),
             ("trainer steps/s phase A/B", by(sps, "{}")),
             ("run 60K s by seeds (projected)", by(res.get("run_60k_s"), "{:.0f}")),
@@ -224,6 +245,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--algos", default=None, help="trainer algorithm (default game_mbcd)")
     ap.add_argument("--solver-loops", default=None, choices=SOLVER_LOOPS + ("auto",),
                     help="the trainer's env.solver_loops (auto: the env part's fastest; default: the preset's)")
+    ap.add_argument("--physics", default=None, choices=PHYSICS + ("auto",),
+                    help="the trainer's and the project sac's env.physics (auto: the env part's fastest)")
+    ap.add_argument("--env-loops", default=None,
+                    help="comma list of the solver_loops modes the env part measures (default: all)")
     ap.add_argument("--budget", default="", help="per-part seconds, e.g. trainer=400,env=200")
     ap.add_argument("--total-budget", type=float, default=None,
                     help="seconds for the whole command (thesis: 540, tiny: none); 0 = none")

@@ -1,6 +1,7 @@
 """The non-stationary MJX HalfCheetah and its traced schedules."""
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -227,3 +228,58 @@ def test_fixed_solver_loops_match_mjx_without_data_dependent_control_flow(env):
 def test_solver_loops_is_validated():
     with pytest.raises(ConfigError, match="env.solver_loops.*mjx"):
         EnvConfig(solver_loops="fast").validate()
+
+
+def _host_reference(env, ps, actions, params):
+    """physics="mujoco_c" written out: per env step, the float32 state and the step's inputs
+    into an MjData, `n_frames` mj_step calls in float64, the state rounded to float32."""
+    m = env.host.model
+    d = mujoco.MjData(m)
+    qpos, qvel, warm = (np.asarray(x, np.float32) for x in (ps.qpos, ps.qvel, ps.qacc_warmstart))
+    scale = np.asarray(env.action_scale(params))
+    out = []
+    for a in np.asarray(actions, np.float32):
+        d.qpos[:], d.qvel[:], d.qacc_warmstart[:] = qpos, qvel, warm
+        d.ctrl[:] = (a * scale).astype(np.float32)
+        d.xfrc_applied[:] = 0.0
+        d.xfrc_applied[1:, 0] = float(params.wind)
+        for _ in range(5):
+            mujoco.mj_step(m, d)
+        qpos, qvel, warm = (np.asarray(x, np.float32) for x in (d.qpos, d.qvel, d.qacc_warmstart))
+        out.append(np.concatenate([qpos[1:], qvel]))
+    return np.stack(out)
+
+
+def test_mujoco_c_physics_is_mujocos_c_step_in_the_jitted_scan(env):
+    """physics="mujoco_c": a vmapped, jitted scan of env steps (three envs with different wind
+    and leg factors, split over two host threads) gives what MuJoCo's own mj_step loop gives,
+    bit for bit; one step from the same states stays within the solver study's 1e-3 of MJX."""
+    host_env = NonStationaryHalfCheetah(EnvConfig(physics="mujoco_c", host_threads=2))
+    assert host_env.host.model.opt.iterations == CFG.solver_iterations
+    assert host_env.host.model.opt.ls_iterations == CFG.ls_iterations
+    params = EnvParams(leg_factor=jnp.array([1.0, 0.3, 0.0]), target_velocity=jnp.full(3, 1.5),
+                       wind=jnp.array([0.0, -4.0, 2.0]))
+    keys = jax.random.split(jax.random.key(3), 3)
+    acts = jax.random.uniform(jax.random.key(4), (STEPS, 3, 6), minval=-1, maxval=1)
+
+    def rollout(e):
+        step = jax.vmap(e.step)
+        return jax.jit(lambda s, a: jax.lax.scan(lambda s, a: (step(s, a, params)[0],) * 2, s,
+                                                 a)[1].obs)
+    states = jax.vmap(host_env.reset)(keys)
+    obs = np.asarray(rollout(host_env)(states, acts))
+    for i in range(3):
+        ps_i = jax.tree.map(lambda x: x[i], states.pipeline_state)
+        p_i = jax.tree.map(lambda x: x[i], params)
+        np.testing.assert_array_equal(obs[:, i], _host_reference(host_env, ps_i, acts[:, i], p_i))
+
+    one_step = lambda e, s: jax.jit(jax.vmap(e.step))(s, acts[0], params)[0].obs
+    mjx_states = jax.vmap(env.reset)(keys)
+    np.testing.assert_allclose(one_step(host_env, states), one_step(env, mjx_states), atol=1e-3)
+
+
+def test_physics_is_validated():
+    with pytest.raises(ConfigError, match="env.physics.*mujoco_c"):
+        EnvConfig(physics="gpu").validate()
+    with pytest.raises(ConfigError, match="env.solver_loops.*mjx"):
+        EnvConfig(physics="mujoco_c", solver_loops="scan").validate()

@@ -3,16 +3,24 @@
 Environment parameters (`EnvParams`) are passed to `step` explicitly (gymnax style), so drift
 schedules stay traced: r = -|v_x - v_target| - 0.1 ||a||^2, the back-leg actuators' actions are
 scaled by `leg_factor`, and `wind` is a constant force (N) along +x on every body.
+The physics is MJX's (`EnvConfig.physics="mjx"`, on the accelerator) or, with `"mujoco_c"`,
+MuJoCo's C engine on the host CPU, called from the jitted step (docs/ENV_SOLVER.md).
 """
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
+import os
+import queue
+from concurrent.futures import ThreadPoolExecutor
 from typing import Sequence
 
 import brax.envs
 import jax
 import jax.numpy as jnp
+import mujoco
+import numpy as np
 from brax.mjx import pipeline as mjx_pipeline
 from flax import struct
 from mujoco.mjx._src import solver as mjx_solver
@@ -26,6 +34,10 @@ ACT_DIM = 6
 # the physics substeps); "scan" a fixed number of masked iterations (the same results, no
 # data-dependent control flow); "unrolled" the same with every loop unrolled (straight-line code).
 SOLVER_LOOPS = ("mjx", "scan", "unrolled")
+# Where the physics runs: "mjx" (MJX, on the accelerator: the whole step stays on the device) or
+# "mujoco_c" (MuJoCo's C engine on the host CPU through a callback, the same model and solver
+# settings in float64; one device-host round trip per env step).
+PHYSICS = ("mjx", "mujoco_c")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +50,8 @@ class EnvConfig:
     solver_iterations: int = 4
     ls_iterations: int = 4
     solver_loops: str = "mjx"
+    physics: str = "mjx"
+    host_threads: int = 0  # physics="mujoco_c": threads stepping a batch of envs (0: one per core)
     reset_noise_scale: float = 0.1
 
     def validate(self, where: str = "env.") -> None:
@@ -53,6 +67,12 @@ class EnvConfig:
         if self.solver_loops not in SOLVER_LOOPS:
             raise ConfigError(f"{where}solver_loops", self.solver_loops,
                               f"must be one of {list(SOLVER_LOOPS)}")
+        if self.physics not in PHYSICS:
+            raise ConfigError(f"{where}physics", self.physics, f"must be one of {list(PHYSICS)}")
+        if self.physics == "mujoco_c" and self.solver_loops != "mjx":
+            raise ConfigError(f"{where}solver_loops", self.solver_loops,
+                              'must be "mjx" with physics "mujoco_c" (the loops are MJX\'s)')
+        check_number(f"{where}host_threads", self.host_threads, lo=0, integer=True)
         check_number(f"{where}reset_noise_scale", self.reset_noise_scale, lo=0)
 
 
@@ -68,8 +88,16 @@ class EnvParams:
 
 
 @struct.dataclass
+class HostState:
+    """The physics state that MuJoCo's C engine carries between env steps (physics="mujoco_c")."""
+    qpos: jax.Array
+    qvel: jax.Array
+    qacc_warmstart: jax.Array
+
+
+@struct.dataclass
 class EnvState:
-    pipeline_state: brax.base.State
+    pipeline_state: brax.base.State | HostState
     obs: jax.Array
 
 
@@ -130,6 +158,60 @@ def fixed_solver_loops(iterations: int, unroll: bool):
         mjx_solver.jax = saved
 
 
+class HostPhysics:
+    """Steps packed rows [qpos, qvel, qacc_warmstart, ctrl, xfrc_applied] (float32, any leading
+    batch shape) by `n_frames` MuJoCo C steps, returning [qpos, qvel, qacc_warmstart]; the batch is
+    split over `threads` threads. MjData come from a shared free list (XLA calls back from its own
+    threads, whose Python thread state, thread-locals included, lasts one call)."""
+
+    def __init__(self, model: mujoco.MjModel, n_frames: int, threads: int):
+        if model.na or model.nmocap:
+            raise ValueError("HostPhysics carries qpos, qvel and qacc_warmstart only: the model "
+                             f"has {model.na} activations and {model.nmocap} mocap bodies")
+        self.model, self.n_frames = model, n_frames
+        nq, nv, nu = model.nq, model.nv, model.nu
+        self.n_out = nq + 2 * nv
+        self.n_in = self.n_out + nu + 6 * model.nbody
+        self._cols = np.cumsum([0, nq, nv, nv, nu, 6 * model.nbody])
+        self.threads = threads or os.cpu_count() or 1
+        self._free = queue.SimpleQueue()
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+
+    def _rows(self, x: np.ndarray, out: np.ndarray, rows: range) -> None:
+        try:
+            d = self._free.get_nowait()
+        except queue.Empty:
+            d = mujoco.MjData(self.model)
+        c = self._cols
+        for i in rows:
+            d.qpos[:], d.qvel[:], d.qacc_warmstart[:] = x[i, c[0]:c[1]], x[i, c[1]:c[2]], x[i, c[2]:c[3]]
+            d.ctrl[:], d.xfrc_applied.flat[:] = x[i, c[3]:c[4]], x[i, c[4]:c[5]]
+            mujoco.mj_step(self.model, d, nstep=self.n_frames)
+            out[i, c[0]:c[1]], out[i, c[1]:c[2]], out[i, c[2]:c[3]] = d.qpos, d.qvel, d.qacc_warmstart
+        self._free.put(d)
+
+    def __call__(self, packed) -> np.ndarray:
+        packed = np.asarray(packed)
+        x = packed.reshape(-1, self.n_in)
+        out = np.empty((x.shape[0], self.n_out), np.float32)
+        n = min(self.threads, x.shape[0])
+        if n > 1:
+            bounds = np.linspace(0, x.shape[0], n + 1).astype(int)
+            list(self._pool.map(lambda k: self._rows(x, out, range(bounds[k], bounds[k + 1])), range(n)))
+        else:
+            self._rows(x, out, range(x.shape[0]))
+        return out.reshape(packed.shape[:-1] + (self.n_out,))
+
+    def step(self, state: HostState, ctrl: jax.Array, xfrc_applied: jax.Array) -> HostState:
+        """The jitted side: one callback with every vmapped env's row."""
+        packed = jnp.concatenate([state.qpos, state.qvel, state.qacc_warmstart, ctrl,
+                                  xfrc_applied.reshape(-1)]).astype(jnp.float32)
+        out = jax.pure_callback(self, jax.ShapeDtypeStruct((self.n_out,), jnp.float32), packed,
+                                vmap_method="broadcast_all")
+        c = self._cols
+        return HostState(qpos=out[c[0]:c[1]], qvel=out[c[1]:c[2]], qacc_warmstart=out[c[2]:c[3]])
+
+
 class NonStationaryHalfCheetah:
     """reset(key) -> EnvState; step(state, action, params) -> (EnvState, StepInfo)."""
 
@@ -144,18 +226,33 @@ class NonStationaryHalfCheetah:
         self._leg_mask = jnp.zeros(ACT_DIM).at[jnp.array(cfg.leg_actuators)].set(1.0)
         self._bodies = jnp.arange(self.base.sys.nbody) > 0  # every body but the world
         self._n_frames = int(round(self.dt / float(self.base.sys.opt.timestep)))
+        self.host = None
+        if cfg.physics == "mujoco_c":
+            model = copy.deepcopy(self.base.unwrapped.sys.mj_model)
+            model.opt.iterations, model.opt.ls_iterations = cfg.solver_iterations, cfg.ls_iterations
+            self.host = HostPhysics(model, self._n_frames, cfg.host_threads)
+
+    def physics_state(self, ps: brax.base.State | HostState) -> brax.base.State | HostState:
+        """This env's physics state from an MJX one (e.g. brax's reset)."""
+        if self.host is None or isinstance(ps, HostState):
+            return ps
+        return HostState(qpos=ps.qpos, qvel=ps.qvel, qacc_warmstart=ps.qacc_warmstart)
 
     def reset(self, key: jax.Array) -> EnvState:
         s = self.base.reset(key)
-        return EnvState(pipeline_state=s.pipeline_state, obs=s.obs)
+        return EnvState(pipeline_state=self.physics_state(s.pipeline_state), obs=s.obs)
 
     def action_scale(self, params: EnvParams) -> jax.Array:
         return 1.0 - self._leg_mask * (1.0 - params.leg_factor)
 
     def step(self, state: EnvState, action: jax.Array, params: EnvParams):
         ps0 = state.pipeline_state
-        xfrc = jnp.zeros_like(ps0.xfrc_applied).at[:, 0].set(self._bodies * params.wind)
-        ps = self._physics(ps0.replace(xfrc_applied=xfrc), action * self.action_scale(params))
+        xfrc = jnp.zeros((self._bodies.shape[0], 6)).at[:, 0].set(self._bodies * params.wind)
+        ctrl = action * self.action_scale(params)
+        if self.host:
+            ps = self.host.step(ps0, ctrl, xfrc)
+        else:
+            ps = self._physics(ps0.replace(xfrc_applied=xfrc), ctrl)
         x_velocity = (ps.qpos[0] - ps0.qpos[0]) / self.dt
         reward = (-jnp.abs(x_velocity - params.target_velocity)
                   - self.cfg.ctrl_cost * jnp.sum(jnp.square(action)))
