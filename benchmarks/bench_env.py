@@ -164,6 +164,22 @@ def latency_us(env, state, steps: int, repeats: int) -> tuple[float, float]:
     return 1e6 * timed(compiled, state, acts, repeats=repeats) / steps, lower_s + compile_s
 
 
+# env options measured beside the default, by the kind in their result keys
+# (env_step_us_<kind>_<mode>_<batch>): (EnvConfig field, modes)
+ENV_OPTIONS = {"loops": ("solver_loops", SOLVER_LOOPS), "physics": ("physics", PHYSICS)}
+
+
+def variant_us(env: dict, kind: str) -> dict:
+    """{mode: {batch: us per env step}} of an env option (kind "loops": `solver_loops`, "physics")
+    from the env part: the default mode's are its `env_step_us` (an env part without the option's
+    key predates it: "mjx")."""
+    key, modes = ENV_OPTIONS[kind]
+    default = env.get(key, "mjx")
+    return {m: dict(env.get("env_step_us") or {}) if m == default else
+            {k.rsplit("_", 1)[1]: v for k, v in env.items() if k.startswith(f"env_step_us_{kind}_{m}_")}
+            for m in modes}
+
+
 def reset_states(n: int) -> EnvState:
     """n reset states of the project env (the initial state of every setting's rollouts)."""
     env = NonStationaryHalfCheetah(EnvConfig())

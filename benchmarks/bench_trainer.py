@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks import Deadline, aot_compile, memory_stats
+from benchmarks import Deadline, aot_compile, bench_env, memory_stats
 from gmbcd_jax.config import Config, make_config
 from gmbcd_jax.envs.schedules import builtin
 from gmbcd_jax.trainer.runner import BatchRun
@@ -323,10 +323,10 @@ def trainer_env_us(parts: dict) -> float | None:
     """The env part's single-env latency with the trainer part's env options (physics, solver
     loops); None if the env part did not measure them."""
     env, tr = parts["env"], parts.get("trainer") if isinstance(parts.get("trainer"), dict) else {}
-    for key, kind in (("physics", "physics"), ("solver_loops", "loops")):
+    for kind, (key, _) in bench_env.ENV_OPTIONS.items():
         mode = tr.get(key, "mjx")
         if mode != env.get(key, "mjx"):
-            return env.get(f"env_step_us_{kind}_{mode}_1")
+            return bench_env.variant_us(env, kind)[mode].get("1")
     return env["env_step_us"]["1"]
 
 

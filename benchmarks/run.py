@@ -87,7 +87,8 @@ def summarize(res: dict) -> dict:
     """The headline keys, computed from the raw parts present."""
     parts = res["parts"]
     env, tr, peer = (_part(res, k) for k in ("env", "trainer", "peer"))
-    out = {"env_step_us": env.get("env_step_us"), "env_step_us_by_physics": variant_us(env, "physics"),
+    out = {"env_step_us": env.get("env_step_us"),
+           "env_step_us_by_physics": bench_env.variant_us(env, "physics"),
            "env_solver_recommended": env.get("recommended"),
            "run_60k_s": tr.get("run_60k_s"), "compile_s": tr.get("compile_s"),
            "run_60k_no_compile_s": {k: v.get("run_60k_s", v.get("run_60k_flat_s")) - v["compile_s"] - v["init_s"]
@@ -161,24 +162,11 @@ def _run_part(name: str, args, budget: float, total: Deadline, res: dict, out_pa
         signal.alarm(0)
 
 
-VARIANTS = {"loops": ("solver_loops", SOLVER_LOOPS), "physics": ("physics", PHYSICS)}
-
-
-def variant_us(env: dict, kind: str) -> dict:
-    """{mode: {batch: us per env step}} of an env option (kind "loops": `solver_loops`, "physics")
-    from the env part: the default mode's are its `env_step_us` (an env part without the option's
-    key predates it: "mjx")."""
-    key, modes = VARIANTS[kind]
-    default = env.get(key, "mjx")
-    return {m: dict(env.get("env_step_us") or {}) if m == default else
-            {k.rsplit("_", 1)[1]: v for k, v in env.items() if k.startswith(f"env_step_us_{kind}_{m}_")}
-            for m in modes}
-
-
 def fastest(res: dict, kind: str) -> str | None:
     """The mode of an env option with the least single-env latency in the env part (None: not
     measured)."""
-    us = {m: by_batch["1"] for m, by_batch in variant_us(_part(res, "env"), kind).items() if "1" in by_batch}
+    us = {m: by_batch["1"] for m, by_batch in bench_env.variant_us(_part(res, "env"), kind).items()
+          if "1" in by_batch}
     return min(us, key=us.get) if us else None
 
 
@@ -186,7 +174,7 @@ def env_overrides(args, res: dict) -> dict:
     """The trainer's and the peer's env options from --solver-loops and --physics ("auto": the
     env part's fastest)."""
     out = {}
-    for kind, (key, _) in VARIANTS.items():
+    for kind, (key, _) in bench_env.ENV_OPTIONS.items():
         value = getattr(args, key)
         value = fastest(res, kind) if value == "auto" else value
         if value:
@@ -206,10 +194,10 @@ def table(res: dict) -> str:
             ("env step us by batch", by(res.get("env_step_us"))),
             ("env step us unbatched", f(env.get("env_step_us_unbatched_1"))),
             *((f"env step us, {kind} {m}, by batch", by(us))
-              for kind in VARIANTS for m, us in variant_us(env, kind).items()),
+              for kind in bench_env.ENV_OPTIONS for m, us in bench_env.variant_us(env, kind).items()),
             ("env solver recommended", f"{rec.get('setting')} ({f(rec.get('latency_us'))} us/step)"),
             *((f"trainer env.{key}", (res["parts"].get("trainer") or {}).get(key, "-"))
-              for key, _ in VARIANTS.values()),
+              for key, _ in bench_env.ENV_OPTIONS.values()),
             ("trainer compile s by seeds", by(res.get("compile_s"))),
             ("trainer steps/s phase A/B", by(sps, "{}")),
             ("run 60K s by seeds (projected)", by(res.get("run_60k_s"), "{:.0f}")),
