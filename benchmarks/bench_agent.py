@@ -3,11 +3,14 @@
 run("thesis"): rollouts at the paper's sizes (B = 100000, H = 10, N = 5 members of 4 x 200, policy
 2 x 256) per matmul precision and member dtype (VARIANTS), with the achieved TFLOP/s of the member
 and policy MLPs against a large square matmul at the same precision and dtype; SAC updates
-(2 x 256, batch 256, D_sim 100000) inside a loop of 1000 updates, for 1 and 8 vmapped seeds, both
-as sac_train (traced count: a while loop) and as a lax.scan of sac_update (static count). run("tiny"): CPU smoke test.
+(2 x 256, batch 256, the trainer's batches from D_z and D_sim of 100000 rows each) inside a loop
+of 1000 updates, for 1 and 8 vmapped seeds: sac_train (traced count) in chunks of
+updates_per_chunk (the default) and one by one, and a lax.scan of sac_update (static count).
+run("tiny"): CPU smoke test.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 
@@ -16,7 +19,7 @@ import jax.numpy as jnp
 
 from benchmarks import timed
 from gmbcd_jax.agents.sac import SACConfig, sac_init, sac_train, sac_update
-from gmbcd_jax.buffers import RingBuffer, Transition, buffer_sample
+from gmbcd_jax.buffers import RingBuffer, Transition, buffer_sample_mixed
 from gmbcd_jax.models.ensemble import EnsembleConfig, ensemble_init
 from gmbcd_jax.rollouts.m2ac import M2ACConfig, m2ac_rollout
 
@@ -80,25 +83,31 @@ def _bench_sac(p: dict, out: dict) -> None:
     cfg.validate()
     n = p["n_updates"]
 
-    def train(state, buf, key, count):  # count traced
-        return sac_train(cfg, state, key, count, lambda k: buffer_sample(buf, k, cfg.batch_size))
+    def sampler(real, sim):  # the trainer's batches: D_z and D_sim rows at real_ratio 0
+        return lambda k: buffer_sample_mixed(real, sim, k, cfg.batch_size, jnp.float32(0.0))
 
-    def scan(state, buf, key, count):  # n static; count unused
+    def train(c):  # count traced
+        return lambda state, real, sim, key, count: sac_train(c, state, key, count, sampler(real, sim))
+
+    def scan(state, real, sim, key, count):  # n static; count unused
         del count
 
         def body(state, k):
             k_batch, k_update = jax.random.split(k)
-            return sac_update(cfg, state, buffer_sample(buf, k_batch, cfg.batch_size), k_update)
+            return sac_update(cfg, state, sampler(real, sim)(k_batch), k_update)
         return jax.lax.scan(body, state, jax.random.split(key, n))
 
+    variants = (("train", train(cfg)), ("train_chunk1", train(dataclasses.replace(cfg, updates_per_chunk=1))),
+                ("scan", scan))
     for seeds in p["seeds"]:
         keys = jax.random.split(jax.random.key(seeds), seeds)
         states = jax.vmap(lambda k: sac_init(k, cfg, OBS_DIM, ACT_DIM))(keys)
-        bufs = jax.vmap(lambda k: _random_buffer(k, p["d_sim"]))(keys)
-        args = (states, bufs, keys, jnp.full((seeds,), n, jnp.int32))
+        real = jax.vmap(lambda k: _random_buffer(k, p["d_sim"]))(keys)
+        sim = jax.vmap(lambda k: _random_buffer(jax.random.fold_in(k, 1), p["d_sim"]))(keys)
+        args = (states, real, sim, keys, jnp.full((seeds,), n, jnp.int32))
         if seeds == 1:  # one seed unbatched
             args = jax.tree.map(lambda x: x[0], args)
-        for name, fn in (("train", train), ("scan", scan)):
+        for name, fn in variants:
             fn = jax.jit(fn if seeds == 1 else jax.vmap(fn))
             s = timed(fn, *args, max_s=float("inf"), repeats=max(1, p["repeats"] // 2))
             out[f"sac_{name}_us_per_update_{seeds}seed"] = 1e6 * s / n

@@ -35,7 +35,7 @@ from mujoco import mjx
 
 from benchmarks import Deadline, aot_compile, timed
 from gmbcd_jax.envs.halfcheetah import (ACT_DIM, PHYSICS, SOLVER_LOOPS, EnvConfig, EnvParams,
-                                        EnvState, NonStationaryHalfCheetah)
+                                        EnvState, HostPhysics, NonStationaryHalfCheetah)
 
 STUDY_JSON = os.path.join(os.path.dirname(__file__), "env_solver.json")  # tracked: travels
 FAMILIES = ("smooth", "uniform", "gait", "bang", "hold")
@@ -89,12 +89,14 @@ SETTINGS = (  # in the order their latency is measured (the likeliest candidates
 PRESETS = {
     "thesis": dict(scan_steps=1000, batches=(1, 8, 64, 1024), repeats=3, settings=SETTINGS,
                    loops_batches=(1, 8, 1024), loops_modes=SOLVER_LOOPS, setting_steps=200,
+                   host_rows=(1, 8, 64, 1024),
                    setting_kinds=("vmap1", "unbatched"),
                    variants=True, study=True, study_steps=1000, study_seeds=8, stride=10, budget_s=300),
     # CPU smoke test: one setting's latency, no study (`study tiny` runs a small one).
     "tiny": dict(scan_steps=20, batches=(1,), repeats=2, setting_steps=20,
                  settings=tuple(s for s in SETTINGS if s.name == "newton_1_1"),
                  setting_kinds=("vmap1",), variants=False, loops_batches=(1,), loops_modes=SOLVER_LOOPS,
+                 host_rows=(1, 8),
                  study=False, study_steps=40,
                  study_seeds=1, stride=10, budget_s=120),
 }
@@ -178,6 +180,23 @@ def variant_us(env: dict, kind: str) -> dict:
     return {m: dict(env.get("env_step_us") or {}) if m == default else
             {k.rsplit("_", 1)[1]: v for k, v in env.items() if k.startswith(f"env_step_us_{kind}_{m}_")}
             for m in modes}
+
+
+def host_call_us(rows: tuple[int, ...], repeats: int) -> dict:
+    """{rows: {threads: us}} of one `HostPhysics` call alone (physics="mujoco_c", no JAX) on that
+    many reset states with random controls, by thread count (1 to the cores, powers of 2; every
+    thread takes at least one row)."""
+    host = NonStationaryHalfCheetah(EnvConfig(physics="mujoco_c")).host
+    ps, m = reset_states(max(rows)).pipeline_state, host.model
+    ctrl = np.random.default_rng(0).uniform(-1, 1, (ps.qpos.shape[0], m.nu))
+    packed = np.concatenate([np.asarray(ps.qpos), np.asarray(ps.qvel), np.asarray(ps.qacc_warmstart), ctrl,
+                             np.zeros((ps.qpos.shape[0], 6 * m.nbody))], axis=1).astype(np.float32)
+    out = {}
+    for n in rows:
+        threads = [t for t in (1, 2, 4, 8, 16, 32, 64) if t <= min(n, os.cpu_count() or 1)]
+        out[str(n)] = {str(t): 1e6 * timed(HostPhysics(m, host.n_frames, t, min_rows=1), packed[:n],
+                                           repeats=max(repeats, 3000 // n)) for t in threads}
+    return out
 
 
 def reset_states(n: int) -> EnvState:
@@ -331,15 +350,27 @@ def run(preset: str = "thesis", study_on: bool | None = None, budget_s: float | 
     states = reset_states(max(p["batches"]))
     first = lambda n: jax.tree.map(lambda x: x[:n], states)
     one = jax.tree.map(lambda x: x[0], states)
-    for n in p["batches"]:
+    others = {ph: NonStationaryHalfCheetah(EnvConfig(physics=ph)) for ph in PHYSICS if ph != env.cfg.physics}
+
+    def variant(name, e, st):
+        if deadline.over():
+            out.setdefault("skipped", []).append(name)
+            return
+        out[f"env_step_us_{name}"], out["env_compile_s"][name] = latency_us(e, st, steps, reps)
+        log(f"[bench_env] {name}: {out[f'env_step_us_{name}']:.1f} us/step "
+            f"(compile {out['env_compile_s'][name]:.1f}s)")
+
+    for n in p["batches"]:  # each batch with the project's env, then with the other physics
         us, comp = latency_us(env, first(n), steps, reps)
         out["env_step_us"][str(n)], out["env_compile_s"][str(n)] = us, comp
         out["env_steps_per_s"][str(n)] = n * 1e6 / us
         log(f"[bench_env] batch {n}: {us:.1f} us/step (compile {comp:.1f}s)")
-    # the other physics at every batch, the solver's loops built the other ways (same physics),
-    # then one unbatched env
-    variants = {f"physics_{ph}_{n}": (NonStationaryHalfCheetah(EnvConfig(physics=ph)), first(n))
-                for ph in PHYSICS if ph != env.cfg.physics for n in p["batches"]}
+        for ph, e in others.items() if p["variants"] else ():
+            variant(f"physics_{ph}_{n}", e, first(n))
+    if p["host_rows"] and not deadline.over():
+        out["host_call_us"] = host_call_us(p["host_rows"], reps)
+    # the solver's loops built the other ways (same physics), then one unbatched env
+    variants = {}
     for n in p["loops_batches"]:
         for mode in p["loops_modes"]:
             if mode != env.cfg.solver_loops:
@@ -347,12 +378,7 @@ def run(preset: str = "thesis", study_on: bool | None = None, budget_s: float | 
                 variants[f"loops_{mode}_{n}"] = (env_m, first(n))
     variants["unbatched_1"] = (env, one)
     for name, (e, st) in variants.items() if p["variants"] else ():
-        if deadline.over():
-            out.setdefault("skipped", []).append(name)
-            continue
-        out[f"env_step_us_{name}"], out["env_compile_s"][name] = latency_us(e, st, steps, reps)
-        log(f"[bench_env] {name}: {out[f'env_step_us_{name}']:.1f} us/step "
-            f"(compile {out['env_compile_s'][name]:.1f}s)")
+        variant(name, e, st)
 
     latency, unbatched, skipped = {default: out["env_step_us"]["1"]}, {}, []
     for kind in p["setting_kinds"]:  # every setting's vmapped latency first, then unbatched

@@ -8,19 +8,21 @@ and phase B (the rest: model fits, M2AC rollouts and SAC on D_sim every F steps)
 budget not reach the window's end and the probes, the rest of phase A only steps the env
 (fast-forward, no training). Later seed counts save phase A: they start at `rollout_start` from
 the base's state (run 0) copied S times with fresh keys, and run phase B only. Then three probe
-episodes with traced schedule overrides (no recompile) split the time: no training period
-(c_step per env step), fits only (c_fit per period), fits and rollouts (c_roll per rollout);
-c_sac per SAC update is what phase B leaves.
+episodes with traced schedule overrides (no recompile) and the CUSUM threshold at infinity (the
+detector runs, no switch: the split assumes one context) split the time: no training period
+(c_step per env step), fits only (c_work per fit epoch-row, fit_work below, at the episode's own
+epochs), fits and rollouts (c_roll per rollout, the fits at their own epochs taken off); c_sac
+per SAC update is what phase B leaves. `probes.switched` names any record that switched.
 
 Projection of a whole run of T = cfg.total_steps steps (one context, no switch), with the
 schedule's periods k (context step n_k, u_k = round(eta * F) SAC updates, r_k = n_k >=
 rollout_start):
     cost(a, b) = (b - a) * c_step + sum over periods in (a, b] of
-                 [c_fit * g(n_k) + c_roll * r_k + u_k * c_sac]
+                 [c_work * fit_work(n_k) + c_roll * r_k + u_k * c_sac]
     run_60k_s  = compile_s + init_s + phase A + phase B (measured) + cost(W, T)
-where W is the window's end and g(n) = fit_work(n) / fit_work(n_probe) scales the fit cost with
-the rows each epoch touches (epochs x rows; a fit's rows are its static capacity when
-fit.scan_batches = 0, else its valid rows), epochs held at the probes'. Phase A is the measured
+where W is the window's end and fit_work(n) is the rows each epoch touches times the epochs (a
+fit's rows are its static capacity when fit.scan_batches = 0, else its valid rows), epochs held
+at the probes' mean (c_fit_s reports one fit at the probes' mid-point). Phase A is the measured
 time up to m (rollout_start, or where the fast-forward began; 0 for the later seed counts) plus
 cost(m, rollout_start) x calibration, the calibration being the measured part over its
 cost(0, m) (the base's, for the later seed counts). `run_60k_flat_s` (no probes needed) takes
@@ -118,6 +120,9 @@ def _phase(cfg: Config, eps: list[dict], start: int, end: int) -> dict:
            "expected": schedule_counts(cfg, first, eps[-1]["t_end"])}
     for k in ("fits", "rollouts", "sac_updates", "switches"):
         out[k] = sum(e[k] for e in eps)
+    for k in ("fit_epochs", "fit_epochs_cusum"):  # per fit
+        out[k] = sum(e[k] * e["fits"] for e in eps) / max(out["fits"], 1)
+    out["t_mid"] = (first + eps[-1]["t_end"]) / 2
     out["steps_per_fit"] = steps / out["fits"] if out["fits"] else None
     return out
 
@@ -215,7 +220,9 @@ def measure(cfg: Config, n_seeds: int, steps: int, probes: bool, deadline: Deadl
 
 def _probes(cfg, out, chunk, state, params, deadline, calibration, log) -> None:
     """The probe episodes and the projection (module docstring), into `out`."""
-    ep_len, b, window, rs = cfg.episode_length, out["phase_b"], out["window_end"], cfg.schedule.rollout_start
+    ep_len, window = cfg.episode_length, out["window_end"]
+    # the cost split assumes one context: CUSUM runs as always but never switches in the probes
+    one_context = params.cusum.replace(h=jnp.full_like(params.cusum.h, jnp.inf))
     variants = {
         "none": params.replace(f_values=jnp.full_like(params.f_values, NEVER)),
         "fits": params.replace(eta_values=jnp.zeros_like(params.eta_values),
@@ -223,25 +230,37 @@ def _probes(cfg, out, chunk, state, params, deadline, calibration, log) -> None:
         "fits_rollouts": params.replace(eta_values=jnp.zeros_like(params.eta_values)),
     }
     recs = {}
-    for name, p in variants.items():
+    for i, (name, p) in enumerate(variants.items()):
         if deadline.over():
             out["probes"] = f"skipped: time budget spent before probe {name!r}"
             return
-        state, recs[name] = chunk(state, p)
+        state, recs[name] = chunk(state, p.replace(cusum=one_context))
+        recs[name]["t_mid"] = window + (i + 0.5) * ep_len
+    project(cfg, out, recs, calibration, log)
+
+
+def project(cfg, out, recs: dict, calibration, log=print) -> None:
+    """The cost split and the 60K projection (module docstring) from the probe records `recs`
+    and out's phase records, into `out` (pure: re-run it on a saved result)."""
+    ep_len, b, window, rs = cfg.episode_length, out["phase_b"], out["window_end"], cfg.schedule.rollout_start
+
+    def fits_work(r):  # epoch-rows of a record's fits, at its own epochs and context step
+        return r["fits"] * fit_work(cfg, int(r["t_mid"]), r["fit_epochs"], r["fit_epochs_cusum"])
+
     c_step = recs["none"]["s"] / ep_len
-    c_fit = (recs["fits"]["s"] - ep_len * c_step) / max(recs["fits"]["fits"], 1)
-    c_roll = ((recs["fits_rollouts"]["s"] - ep_len * c_step) / max(recs["fits_rollouts"]["rollouts"], 1)
-              - c_fit)
-    c_sac = ((b["s"] - b["steps"] * c_step - b["fits"] * c_fit - b["rollouts"] * c_roll)
+    c_work = (recs["fits"]["s"] - ep_len * c_step) / max(fits_work(recs["fits"]), 1.0)  # s per epoch-row
+    fr = recs["fits_rollouts"]
+    c_roll = (fr["s"] - ep_len * c_step - c_work * fits_work(fr)) / max(fr["rollouts"], 1)
+    c_sac = ((b["s"] - b["steps"] * c_step - c_work * fits_work(b) - b["rollouts"] * c_roll)
              / max(b["sac_updates"], 1))
     e_sub = float(np.mean([recs[k]["fit_epochs"] for k in ("fits", "fits_rollouts")]))
     e_all = float(np.mean([recs[k]["fit_epochs_cusum"] for k in ("fits", "fits_rollouts")]))
-    base = fit_work(cfg, window + 2 * ep_len, e_sub, e_all) or 1.0  # at the probes' mid-point
+    c_fit = c_work * fit_work(cfg, window + 2 * ep_len, e_sub, e_all)  # one fit at the probes' mid-point
 
     def cost(a: int, z: int) -> dict:
         periods = schedule_periods(cfg, a, z)
         return {"steps": (z - a) * c_step,
-                "fits": sum(c_fit * fit_work(cfg, n, e_sub, e_all) / base for n, *_ in periods),
+                "fits": sum(c_work * fit_work(cfg, n, e_sub, e_all) for n, *_ in periods),
                 "rollouts": sum(c_roll for *_, r in periods if r),
                 "sac": sum(u * c_sac for _, _, _, u, _ in periods)}
 
@@ -249,7 +268,8 @@ def _probes(cfg, out, chunk, state, params, deadline, calibration, log) -> None:
                      "c_rollout_s": c_roll, "c_sac_update_ms": 1e3 * c_sac,
                      "fit_epochs": e_sub, "fit_epochs_cusum": e_all,
                      "negative": [k for k, v in (("c_fit", c_fit), ("c_roll", c_roll), ("c_sac", c_sac))
-                                  if v < 0]}
+                                  if v < 0],
+                     "switched": [k for k, r in (*recs.items(), ("phase_b", b)) if r["switches"]]}
     # phase A: measured up to m, the cost model (calibrated on the measured part) for the rest
     m = out["phase_a_measured_to"]
     a_measured = out["phase_a"]["s"] if out["phase_a"] else 0.0
@@ -370,5 +390,29 @@ def floor_sum_60k(parts: dict, preset: str = "thesis") -> dict:
             "floor_counts": schedule_counts(cfg, 0, cfg.total_steps)}
 
 
+def reproject(trainer: dict, log=print) -> dict:
+    """A saved trainer part with its projections recomputed by this module's cost model (from
+    its recorded episodes and probes: no device needed); seed counts without probes are left."""
+    cfg = config(trainer["preset"], trainer["algorithm"], trainer.get("overrides") or None)
+    rs, out = cfg.schedule.rollout_start, json.loads(json.dumps(trainer))
+    base = out["by_seeds"].get(str(min(int(k) for k in out["by_seeds"])))
+    for n, r in out["by_seeds"].items():
+        if not isinstance(r.get("probes"), dict):
+            continue
+        recs = r["probes"]["episodes"]
+        for i, name in enumerate(("none", "fits", "fits_rollouts")):
+            recs[name]["t_mid"] = r["window_end"] + (i + 0.5) * cfg.episode_length
+        measured = [e for e in r["episodes"] if not e["fast_forward"]]
+        r["phase_a"], r["phase_b"] = _phase(cfg, measured, 0, rs), _phase(cfg, measured, rs, r["window_end"])
+        project(cfg, r, recs, None if r is base else base.get("calibration"), log)
+        out["run_60k_s"][n] = r["run_60k_s"]
+    return out
+
+
 if __name__ == "__main__":
-    print(json.dumps(run(sys.argv[1] if len(sys.argv) > 1 else "thesis"), indent=1, default=str))
+    if sys.argv[1:2] == ["reproject"]:  # reproject PATH: a saved result (run.py's or this module's)
+        with open(sys.argv[2]) as f:
+            saved = json.load(f)
+        print(json.dumps(reproject(saved["parts"]["trainer"] if "parts" in saved else saved)["run_60k_s"]))
+    else:
+        print(json.dumps(run(sys.argv[1] if len(sys.argv) > 1 else "thesis"), indent=1, default=str))

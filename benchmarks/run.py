@@ -211,7 +211,10 @@ def table(res: dict) -> str:
         if isinstance(pr, dict):
             rows.append((f"trainer {k} seeds: step ms / fit s / rollout s / SAC ms",
                          f"{pr['c_step_ms']:.2f} / {pr['c_fit_s']:.2f} / {pr['c_rollout_s']:.2f} / "
-                         f"{pr['c_sac_update_ms']:.3f}"))
+                         f"{pr['c_sac_update_ms']:.3f}"
+                         + "".join(f" ({', '.join(pr[k])}: {k})" for k in ("negative", "switched") if pr.get(k))))
+    for k, v in (_part(res, "env").get("host_call_us") or {}).items():
+        rows.append((f"host physics call us, {k} rows, by threads", "  ".join(f"{t}: {us:.0f}" for t, us in v.items())))
     for k, v in (res.get("targets") or {}).items():
         rows.append((f"target {k}", "not measured" if v is None else
                      f"{v['value']:.1f} vs {v['limit']} -> {'met' if v['met'] else 'MISSED'}"))
@@ -280,6 +283,7 @@ def main(argv=None) -> dict:
         try:
             res["parts"][name] = _run_part(name, args, budget, total, res, args.out)
             res["part_status"][name] = "ok"
+            res.get("errors", {}).pop(name, None)  # an earlier call's failure of this part
         except Exception as e:  # PartTimeout or an error: keep the rest
             res["part_status"][name] = f"{type(e).__name__}: {e}"[:500]
             res.setdefault("errors", {})[name] = traceback.format_exc()[-4000:]

@@ -63,6 +63,15 @@ def buffer_sample(buf: RingBuffer, key: jax.Array, batch_size: int) -> Transitio
     return jax.tree.map(lambda d: d[idx], buf.data)
 
 
+def buffer_sample_mixed(real: RingBuffer, sim: RingBuffer, key: jax.Array, batch_size: int,
+                        real_share: jax.Array) -> Transition:
+    """A batch whose rows come from `real` with probability real_share, else from `sim`."""
+    k_real, k_sim, k_mix = jax.random.split(key, 3)
+    take_real = jax.random.uniform(k_mix, (batch_size,)) < real_share
+    return jax.tree.map(lambda r, s: jnp.where(take_real.reshape((-1,) + (1,) * (r.ndim - 1)), r, s),
+                        buffer_sample(real, k_real, batch_size), buffer_sample(sim, k_sim, batch_size))
+
+
 def valid_index(buf: RingBuffer, i: jax.Array) -> jax.Array:
     """Maps i in [0, count) (0 = oldest) to its storage position."""
     start = jnp.where(buf.count < buf.capacity, 0, buf.ptr)

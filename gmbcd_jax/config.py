@@ -165,7 +165,7 @@ PRESET_DEFAULTS: dict[str, dict] = {
              "model": {"n_members": 2, "hidden": [16, 16]},
              "fit": {"batch_size": 64, "max_epochs": 5, "max_holdout": 200},
              "m2ac": {"n_starts": 64, "horizon": 2},
-             "sac": {"hidden": [16, 16], "batch_size": 32},
+             "sac": {"hidden": [16, 16], "batch_size": 32, "updates_per_chunk": 8},  # chunks run
              "schedule": {"f_bounds": [], "f_values": [100], "eta_bounds": [], "eta_values": [0.2],
                           "rollout_start": 200, "d_sub_size": 256, "sim_capacity": 1000},
              "cusum": {"dataset_capacity": 2000, "k_max": 3, "min_steps": 200}},

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gmbcd_jax.envs import schedules
-from gmbcd_jax.envs.halfcheetah import EnvConfig, EnvParams, NonStationaryHalfCheetah
+from gmbcd_jax.envs.halfcheetah import EnvConfig, EnvParams, HostPhysics, NonStationaryHalfCheetah
 from gmbcd_jax.validation import ConfigError
 
 STEPS = 40
@@ -252,8 +252,8 @@ def _host_reference(env, ps, actions, params):
 
 def test_mujoco_c_physics_is_mujocos_c_step_in_the_jitted_scan(env):
     """physics="mujoco_c": a vmapped, jitted scan of env steps (three envs with different wind
-    and leg factors, split over two host threads) gives what MuJoCo's own mj_step loop gives,
-    bit for bit; one step from the same states stays within the solver study's 1e-3 of MJX."""
+    and leg factors) gives what MuJoCo's own mj_step loop gives, bit for bit; one step from the
+    same states stays within the solver study's 1e-3 of MJX."""
     host_env = NonStationaryHalfCheetah(EnvConfig(physics="mujoco_c", host_threads=2))
     assert host_env.host.model.opt.iterations == CFG.solver_iterations
     assert host_env.host.model.opt.ls_iterations == CFG.ls_iterations
@@ -275,7 +275,24 @@ def test_mujoco_c_physics_is_mujocos_c_step_in_the_jitted_scan(env):
 
     one_step = lambda e, s: jax.jit(jax.vmap(e.step))(s, acts[0], params)[0].obs
     mjx_states = jax.vmap(env.reset)(keys)
+    np.testing.assert_array_equal(states.obs, mjx_states.obs)  # brax's reset, without MJX
+    for name in ("qpos", "qvel", "qacc_warmstart"):
+        np.testing.assert_array_equal(getattr(states.pipeline_state, name),
+                                      getattr(mjx_states.pipeline_state, name))
     np.testing.assert_allclose(one_step(host_env, states), one_step(env, mjx_states), atol=1e-3)
+
+
+def test_host_physics_rows_split_over_threads_equal_one_thread():
+    host = NonStationaryHalfCheetah(EnvConfig(physics="mujoco_c")).host
+    rng = np.random.default_rng(0)
+    x = np.zeros((7, host.n_in), np.float32)
+    x[:, :host.model.nq + host.model.nv] = rng.normal(0.0, 0.1, (7, host.model.nq + host.model.nv))
+    x[:, host.n_out:host.n_out + host.model.nu] = rng.uniform(-1, 1, (7, host.model.nu))
+    one = HostPhysics(host.model, host.n_frames, threads=1)(x)
+    split = HostPhysics(host.model, host.n_frames, threads=3, min_rows=2)  # shares of 2, 2 and 3 rows
+    np.testing.assert_array_equal(split(x), one)
+    np.testing.assert_array_equal(split(x.reshape(7, 1, -1))[:, 0], one)  # any leading batch shape
+    assert not np.allclose(one[:, :host.model.nq], x[:, :host.model.nq])  # it stepped
 
 
 def test_physics_is_validated():

@@ -1,4 +1,6 @@
 """SAC on a discounted linear-quadratic regulator with a closed-form optimum."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -6,7 +8,8 @@ import pytest
 
 from gmbcd_jax.agents.networks import tanh_gaussian_sample
 from gmbcd_jax.agents.sac import SACConfig, sac_init, sac_train, select_action
-from gmbcd_jax.buffers import Transition, buffer_add_batch, buffer_init, buffer_sample
+from gmbcd_jax.buffers import (Transition, buffer_add_batch, buffer_init, buffer_sample,
+                               buffer_sample_mixed)
 from gmbcd_jax.validation import ConfigError
 
 # x' = clip(x + DT a, -X_MAX, X_MAX), r = -(x^2 + a^2), a in [-1, 1]. From |x| <= 1 the optimal
@@ -89,6 +92,24 @@ def _buffer(seed, count):
     return buffer_add_batch(buf, items)
 
 
+def test_mixed_batches_take_real_rows_at_the_real_share():
+    """buffer_sample_mixed (the trainer's SAC batches): each row whole from one buffer, real with
+    probability real_share (binomial bounds at 5 sigma), only valid rows."""
+    def tagged(sign, count):  # obs[:, 0] and reward = sign * (row + 1)
+        row = np.arange(count, dtype=np.float32) + 1
+        return buffer_add_batch(buffer_init(64, 3, 2), Transition(
+            obs=np.stack([sign * row] * 3, 1), action=np.zeros((count, 2), np.float32),
+            reward=sign * row, next_obs=np.zeros((count, 3), np.float32)))
+    real, sim, n = tagged(1.0, 40), tagged(-1.0, 64), 4096
+    sample = jax.jit(buffer_sample_mixed, static_argnums=3)
+    for share in (0.0, 0.25, 1.0):
+        b = jax.tree.map(np.asarray, sample(real, sim, jax.random.key(2), n, jnp.float32(share)))
+        np.testing.assert_array_equal(b.obs[:, 0], b.reward)
+        is_real = b.reward > 0
+        assert np.all(b.reward[is_real] <= 40) and np.all(b.reward[~is_real] >= -64)
+        assert abs(is_real.mean() - share) <= 5 * np.sqrt(share * (1 - share) / n)
+
+
 # 2-D tanh-Gaussian entropy is <= 2 log 2 < 2: the target is out of reach, beta must rise.
 SMALL = SACConfig(hidden=(16, 16), batch_size=32, target_entropy=2.0)
 
@@ -124,6 +145,18 @@ def test_update_count_is_traced():
     assert sizes[0] == sizes[-1]  # no recompilation for another n
     assert set(metrics) == {"q_loss", "policy_loss", "alpha", "entropy"}
     assert float(metrics["q_loss"]) > 0
+
+
+def test_chunks_of_updates_are_the_updates_one_by_one():
+    """updates_per_chunk draws a chunk's batches at once and scans them: the same n updates."""
+    state, buf = init(jax.random.key(0), SMALL, 3, 2), _buffer(0, 40)
+    sample = lambda k: buffer_sample(buf, k, SMALL.batch_size)  # noqa: E731
+    for n in (3, 10):  # fewer than a chunk; two chunks and a remainder of two
+        chunked = train(dataclasses.replace(SMALL, updates_per_chunk=4), state, jax.random.key(1), n, sample)
+        single = train(dataclasses.replace(SMALL, updates_per_chunk=1), state, jax.random.key(1), n, sample)
+        assert int(chunked[0].n_updates) == n
+        for got, want in zip(jax.tree.leaves(chunked), jax.tree.leaves(single)):
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
 
 
 def test_temperature_rises_when_entropy_is_below_target():

@@ -37,6 +37,7 @@ class SACConfig:
     target_entropy: float | None = None  # None: -act_dim
     log_std_min: float = -20.0
     log_std_max: float = 2.0
+    updates_per_chunk: int = 32  # updates per device loop iteration, their batches drawn at once
 
     def validate(self, where: str = "sac.") -> None:
         if len(self.hidden) == 0:
@@ -52,6 +53,7 @@ class SACConfig:
             check_number(f"{where}target_entropy", self.target_entropy)
         check_number(f"{where}log_std_min", self.log_std_min)
         check_number(f"{where}log_std_max", self.log_std_max, lo=self.log_std_min, lo_open=True)
+        check_number(f"{where}updates_per_chunk", self.updates_per_chunk, lo=1, integer=True)
 
     def entropy_target(self, act_dim: int) -> float:
         return -float(act_dim) if self.target_entropy is None else float(self.target_entropy)
@@ -148,15 +150,32 @@ def sac_train(cfg: SACConfig, state: SACState, key: jax.Array, n_updates: jax.Ar
               sample_batch: Callable[[jax.Array], Transition]):
     """n_updates (traced) SAC steps on batches from sample_batch(key); returns the mean metrics.
 
-    Update i uses fold_in(key, i), so a run of n updates is a prefix of a run of m > n.
+    Update i uses fold_in(key, i), so a run of n updates is a prefix of a run of m > n. The updates
+    run as chunks of cfg.updates_per_chunk (a static scan whose batches are drawn at once), then
+    one by one for the remainder: the same updates, with fewer device loop iterations and kernels.
     """
-    def body(i, carry):
+    u = cfg.updates_per_chunk
+
+    def keys(i):  # [k_batch, k_update] of update i
+        return jax.random.split(jax.random.fold_in(key, i))
+
+    def update(carry, batch_and_key):
         state, sums = carry
-        k_batch, k_update = jax.random.split(jax.random.fold_in(key, i))
-        state, metrics = sac_update(cfg, state, sample_batch(k_batch), k_update)
-        return state, jax.tree.map(jnp.add, sums, metrics)
+        state, metrics = sac_update(cfg, state, *batch_and_key)
+        return (state, jax.tree.map(jnp.add, sums, metrics)), None
+
+    def chunk(c, carry):
+        k = jax.vmap(keys)(c * u + jnp.arange(u))
+        return jax.lax.scan(update, carry, (jax.vmap(sample_batch)(k[:, 0]), k[:, 1]))[0]
+
+    def one(i, carry):
+        k = keys(i)
+        return update(carry, (sample_batch(k[0]), k[1]))[0]
 
     zeros = {name: jnp.zeros((), jnp.float32) for name in METRICS}
     n_updates = jnp.asarray(n_updates, jnp.int32)
-    state, sums = jax.lax.fori_loop(0, n_updates, body, (state, zeros))
+    carry, done = (state, zeros), jnp.int32(0)
+    if u > 1:
+        carry, done = jax.lax.fori_loop(0, n_updates // u, chunk, carry), n_updates // u * u
+    state, sums = jax.lax.fori_loop(done, n_updates, one, carry)
     return state, jax.tree.map(lambda s: s / jnp.maximum(n_updates, 1), sums)

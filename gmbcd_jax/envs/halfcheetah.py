@@ -51,7 +51,7 @@ class EnvConfig:
     ls_iterations: int = 4
     solver_loops: str = "mjx"
     physics: str = "mjx"
-    host_threads: int = 0  # physics="mujoco_c": threads stepping a batch of envs (0: one per core)
+    host_threads: int = 0  # physics="mujoco_c": threads stepping a batch of envs (0: cores, at most 4)
     reset_noise_scale: float = 0.1
 
     def validate(self, where: str = "env.") -> None:
@@ -161,46 +161,51 @@ def fixed_solver_loops(iterations: int, unroll: bool):
 class HostPhysics:
     """Steps packed rows [qpos, qvel, qacc_warmstart, ctrl, xfrc_applied] (float32, any leading
     batch shape) by `n_frames` MuJoCo C steps, returning [qpos, qvel, qacc_warmstart]; the batch is
-    split over `threads` threads. MjData come from a shared free list (XLA calls back from its own
-    threads, whose Python thread state, thread-locals included, lasts one call)."""
+    split over up to `threads` threads of at least `min_rows` rows each (the calling thread takes
+    one share). MjData come from a shared free list (XLA calls back from its own threads, whose
+    Python thread state, thread-locals included, lasts one call)."""
 
-    def __init__(self, model: mujoco.MjModel, n_frames: int, threads: int):
+    STATE_IN = (mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL | mujoco.mjtState.mjSTATE_WARMSTART
+                | mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_XFRC_APPLIED)  # the packed order
+    STATE_OUT = mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL | mujoco.mjtState.mjSTATE_WARMSTART
+    DEFAULT_MAX_THREADS = 4  # more were slower on a 16-core host (the rows' Python calls share the GIL)
+
+    def __init__(self, model: mujoco.MjModel, n_frames: int, threads: int, min_rows: int = 16):
         if model.na or model.nmocap:
             raise ValueError("HostPhysics carries qpos, qvel and qacc_warmstart only: the model "
                              f"has {model.na} activations and {model.nmocap} mocap bodies")
-        self.model, self.n_frames = model, n_frames
-        nq, nv, nu = model.nq, model.nv, model.nu
-        self.n_out = nq + 2 * nv
-        self.n_in = self.n_out + nu + 6 * model.nbody
-        self._cols = np.cumsum([0, nq, nv, nv, nu, 6 * model.nbody])
-        self.threads = threads or os.cpu_count() or 1
+        self.model, self.n_frames, self.min_rows = model, n_frames, min_rows
+        nq, nv = model.nq, model.nv
+        self.n_out = mujoco.mj_stateSize(model, self.STATE_OUT)
+        self.n_in = mujoco.mj_stateSize(model, self.STATE_IN)
+        self._cols = np.cumsum([0, nq, nv, nv])
+        self.threads = threads or min(self.DEFAULT_MAX_THREADS, os.cpu_count() or 1)
         self._free = queue.SimpleQueue()
-        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self._pool = ThreadPoolExecutor(self.threads - 1) if self.threads > 1 else None
 
-    def _rows(self, x: np.ndarray, out: np.ndarray, rows: range) -> None:
+    def _rows(self, x: np.ndarray, out: np.ndarray, start: int, stop: int) -> None:
         try:
             d = self._free.get_nowait()
         except queue.Empty:
             d = mujoco.MjData(self.model)
-        c = self._cols
-        for i in rows:
-            d.qpos[:], d.qvel[:], d.qacc_warmstart[:] = x[i, c[0]:c[1]], x[i, c[1]:c[2]], x[i, c[2]:c[3]]
-            d.ctrl[:], d.xfrc_applied.flat[:] = x[i, c[3]:c[4]], x[i, c[4]:c[5]]
+        for i in range(start, stop):
+            mujoco.mj_setState(self.model, d, x[i], self.STATE_IN)
             mujoco.mj_step(self.model, d, nstep=self.n_frames)
-            out[i, c[0]:c[1]], out[i, c[1]:c[2]], out[i, c[2]:c[3]] = d.qpos, d.qvel, d.qacc_warmstart
+            mujoco.mj_getState(self.model, d, out[i], self.STATE_OUT)
         self._free.put(d)
 
     def __call__(self, packed) -> np.ndarray:
         packed = np.asarray(packed)
-        x = packed.reshape(-1, self.n_in)
-        out = np.empty((x.shape[0], self.n_out), np.float32)
-        n = min(self.threads, x.shape[0])
-        if n > 1:
-            bounds = np.linspace(0, x.shape[0], n + 1).astype(int)
-            list(self._pool.map(lambda k: self._rows(x, out, range(bounds[k], bounds[k + 1])), range(n)))
-        else:
-            self._rows(x, out, range(x.shape[0]))
-        return out.reshape(packed.shape[:-1] + (self.n_out,))
+        x = packed.reshape(-1, self.n_in).astype(np.float64)
+        out = np.empty((x.shape[0], self.n_out))
+        rows = x.shape[0]
+        n = max(1, min(self.threads, rows // self.min_rows))
+        bounds = [rows * k // n for k in range(n + 1)]
+        shares = [self._pool.submit(self._rows, x, out, bounds[k], bounds[k + 1]) for k in range(1, n)]
+        self._rows(x, out, bounds[0], bounds[1])
+        for share in shares:
+            share.result()
+        return out.astype(np.float32).reshape(packed.shape[:-1] + (self.n_out,))
 
     def step(self, state: HostState, ctrl: jax.Array, xfrc_applied: jax.Array) -> HostState:
         """The jitted side: one callback with every vmapped env's row."""
@@ -239,8 +244,17 @@ class NonStationaryHalfCheetah:
         return HostState(qpos=ps.qpos, qvel=ps.qvel, qacc_warmstart=ps.qacc_warmstart)
 
     def reset(self, key: jax.Array) -> EnvState:
-        s = self.base.reset(key)
-        return EnvState(pipeline_state=self.physics_state(s.pipeline_state), obs=s.obs)
+        """brax's reset; with physics="mujoco_c" its state without MJX's forward pass (the
+        observation needs none), so no MJX code is compiled."""
+        if self.host is None:
+            s = self.base.reset(key)
+            return EnvState(pipeline_state=s.pipeline_state, obs=s.obs)
+        _, k_q, k_v = jax.random.split(key, 3)  # brax's draws
+        sys, noise = self.base.sys, self.cfg.reset_noise_scale
+        qpos = sys.init_q + jax.random.uniform(k_q, (sys.q_size(),), minval=-noise, maxval=noise)
+        qvel = noise * jax.random.normal(k_v, (sys.qd_size(),))
+        ps = HostState(qpos=qpos, qvel=qvel, qacc_warmstart=jnp.zeros_like(qvel))
+        return EnvState(pipeline_state=ps, obs=jnp.concatenate([qpos[1:], qvel]))
 
     def action_scale(self, params: EnvParams) -> jax.Array:
         return 1.0 - self._leg_mask * (1.0 - params.leg_factor)

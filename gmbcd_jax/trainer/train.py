@@ -22,7 +22,7 @@ from flax import struct
 
 from gmbcd_jax.agents.sac import sac_init, sac_train, select_action
 from gmbcd_jax.buffers import (RingBuffer, Transition, buffer_add_batch, buffer_init,
-                               buffer_sample, transition_zeros)
+                               buffer_sample, buffer_sample_mixed, transition_zeros)
 from gmbcd_jax.config import Config
 from gmbcd_jax.detection.cusum import CusumParams
 from gmbcd_jax.detection.library import (Library, detect_step, library_init, live_slot,
@@ -232,14 +232,9 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
         real_share = jnp.where(use_sim, p.real_ratio, 1.0)
 
         def sample_batch(k):
-            k_real, k_sim, k_mix = jax.random.split(k, 3)
-            real = buffer_sample(slot.data, k_real, sac_cfg.batch_size)
             if not cfg.uses_models:
-                return real
-            model_data = buffer_sample(sim, k_sim, sac_cfg.batch_size)
-            take_real = jax.random.uniform(k_mix, (sac_cfg.batch_size,)) < real_share
-            return jax.tree.map(lambda r, s: jnp.where(take_real.reshape((-1,) + (1,) * (r.ndim - 1)), r, s),
-                                real, model_data)
+                return buffer_sample(slot.data, k, sac_cfg.batch_size)
+            return buffer_sample_mixed(slot.data, sim, k, sac_cfg.batch_size, real_share)
 
         agent, sac_m = sac_train(sac_cfg, slot.agent, k_sac, n_updates, sample_batch)
         faults |= jnp.where(jnp.isfinite(jnp.stack(list(sac_m.values()))).all(), 0, FAULT_BITS["sac"])
