@@ -26,12 +26,15 @@ from gmbcd_jax.rollouts.m2ac import M2ACConfig, m2ac_rollout
 # rollout variants: (name, jax.default_matmul_precision, M2ACConfig.model_dtype)
 VARIANTS = (("default", None, "float32"), ("tensorfloat32", "tensorfloat32", "float32"),
             ("bf16matmul", "bfloat16", "float32"), ("bf16model", None, "bfloat16"))
+SAC_VARIANTS = ("train", "train_chunk1", "scan")  # sac_train chunked (the default), one by one; a static scan
 PRESETS = {
     "thesis": dict(n_starts=100_000, horizon=10, n_members=5, model_hidden=(200,) * 4,
                    sac_hidden=(256, 256), batch_size=256, data_size=60_000, d_sim=100_000,
-                   n_updates=1000, seeds=(1, 8), matmul_n=8192, repeats=10, variants=VARIANTS),
+                   n_updates=1000, seeds=(1, 8), matmul_n=8192, repeats=10, variants=VARIANTS,
+                   sac_variants=SAC_VARIANTS),
     "tiny": dict(n_starts=1000, horizon=2, n_members=3, model_hidden=(16, 16), sac_hidden=(16, 16),
                  batch_size=32, data_size=500, d_sim=2000, n_updates=20, seeds=(1, 2), matmul_n=256,
+                 sac_variants=SAC_VARIANTS,
                  repeats=2, variants=VARIANTS[::3]),
 }
 OBS_DIM, ACT_DIM = 17, 6
@@ -97,8 +100,8 @@ def _bench_sac(p: dict, out: dict) -> None:
             return sac_update(cfg, state, sampler(real, sim)(k_batch), k_update)
         return jax.lax.scan(body, state, jax.random.split(key, n))
 
-    variants = (("train", train(cfg)), ("train_chunk1", train(dataclasses.replace(cfg, updates_per_chunk=1))),
-                ("scan", scan))
+    variants = {"train": train(cfg), "train_chunk1": train(dataclasses.replace(cfg, updates_per_chunk=1)),
+                "scan": scan}
     for seeds in p["seeds"]:
         keys = jax.random.split(jax.random.key(seeds), seeds)
         states = jax.vmap(lambda k: sac_init(k, cfg, OBS_DIM, ACT_DIM))(keys)
@@ -107,8 +110,8 @@ def _bench_sac(p: dict, out: dict) -> None:
         args = (states, real, sim, keys, jnp.full((seeds,), n, jnp.int32))
         if seeds == 1:  # one seed unbatched
             args = jax.tree.map(lambda x: x[0], args)
-        for name, fn in variants:
-            fn = jax.jit(fn if seeds == 1 else jax.vmap(fn))
+        for name in p["sac_variants"]:
+            fn = jax.jit(variants[name] if seeds == 1 else jax.vmap(variants[name]))
             s = timed(fn, *args, max_s=float("inf"), repeats=max(1, p["repeats"] // 2))
             out[f"sac_{name}_us_per_update_{seeds}seed"] = 1e6 * s / n
 

@@ -40,7 +40,7 @@ TOTAL_S = {"thesis": 540.0, "tiny": None}
 GRACE_S = 30  # how long past its budget a part that cannot stop by itself is let run
 # --components floors: the other parts' thesis presets cut to the figures the floor sum needs
 FLOORS = {"models": lambda p: dict(p, batches=(), layouts=(), repeats=1),
-          "agent": lambda p: dict(p, variants=p["variants"][:1], repeats=3),
+          "agent": lambda p: dict(p, variants=p["variants"][:1], sac_variants=("train",), repeats=3),
           "detection": lambda p: dict(p, repeats=2)}
 TARGETS = {"run_60k_s_1": 300, "run_60k_s_8": 480, "compile_s": 90, "floor_ratio": 2.0}
 
