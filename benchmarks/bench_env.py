@@ -186,11 +186,11 @@ def host_call_us(rows: tuple[int, ...], repeats: int) -> dict:
     """{rows: {threads: us}} of one `HostPhysics` call alone (physics="mujoco_c", no JAX) on that
     many reset states with random controls, by thread count (1 to the cores, powers of 2; every
     thread takes at least one row)."""
-    host = NonStationaryHalfCheetah(EnvConfig(physics="mujoco_c")).host
-    ps, m = reset_states(max(rows)).pipeline_state, host.model
-    ctrl = np.random.default_rng(0).uniform(-1, 1, (ps.qpos.shape[0], m.nu))
-    packed = np.concatenate([np.asarray(ps.qpos), np.asarray(ps.qvel), np.asarray(ps.qacc_warmstart), ctrl,
-                             np.zeros((ps.qpos.shape[0], 6 * m.nbody))], axis=1).astype(np.float32)
+    env = NonStationaryHalfCheetah(EnvConfig(physics="mujoco_c"))
+    host, m, n_max = env.host, env.host.model, max(rows)
+    ctrl = np.random.default_rng(0).uniform(-1, 1, (n_max, m.nu))
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), n_max)).pipeline_state
+    packed = np.asarray(jax.vmap(host.pack)(states, ctrl, np.zeros((n_max, m.nbody, 6))))
     out = {}
     for n in rows:
         threads = [t for t in (1, 2, 4, 8, 16, 32, 64) if t <= min(n, os.cpu_count() or 1)]

@@ -122,7 +122,7 @@ def _phase(cfg: Config, eps: list[dict], start: int, end: int) -> dict:
         out[k] = sum(e[k] for e in eps)
     for k in ("fit_epochs", "fit_epochs_cusum"):  # per fit
         out[k] = sum(e[k] * e["fits"] for e in eps) / max(out["fits"], 1)
-    out["t_mid"] = (first + eps[-1]["t_end"]) / 2
+    out["t_end"] = eps[-1]["t_end"]
     out["steps_per_fit"] = steps / out["fits"] if out["fits"] else None
     return out
 
@@ -220,7 +220,6 @@ def measure(cfg: Config, n_seeds: int, steps: int, probes: bool, deadline: Deadl
 
 def _probes(cfg, out, chunk, state, params, deadline, calibration, log) -> None:
     """The probe episodes and the projection (module docstring), into `out`."""
-    ep_len, window = cfg.episode_length, out["window_end"]
     # the cost split assumes one context: CUSUM runs as always but never switches in the probes
     one_context = params.cusum.replace(h=jnp.full_like(params.cusum.h, jnp.inf))
     variants = {
@@ -230,12 +229,11 @@ def _probes(cfg, out, chunk, state, params, deadline, calibration, log) -> None:
         "fits_rollouts": params.replace(eta_values=jnp.zeros_like(params.eta_values)),
     }
     recs = {}
-    for i, (name, p) in enumerate(variants.items()):
+    for name, p in variants.items():
         if deadline.over():
             out["probes"] = f"skipped: time budget spent before probe {name!r}"
             return
         state, recs[name] = chunk(state, p.replace(cusum=one_context))
-        recs[name]["t_mid"] = window + (i + 0.5) * ep_len
     project(cfg, out, recs, calibration, log)
 
 
@@ -244,8 +242,9 @@ def project(cfg, out, recs: dict, calibration, log=print) -> None:
     and out's phase records, into `out` (pure: re-run it on a saved result)."""
     ep_len, b, window, rs = cfg.episode_length, out["phase_b"], out["window_end"], cfg.schedule.rollout_start
 
-    def fits_work(r):  # epoch-rows of a record's fits, at its own epochs and context step
-        return r["fits"] * fit_work(cfg, int(r["t_mid"]), r["fit_epochs"], r["fit_epochs_cusum"])
+    def fits_work(r):  # epoch-rows of a record's fits, at its own epochs and mid-point step
+        mid = r["t_end"] - r.get("steps", ep_len) // 2
+        return r["fits"] * fit_work(cfg, mid, r["fit_epochs"], r["fit_epochs_cusum"])
 
     c_step = recs["none"]["s"] / ep_len
     c_work = (recs["fits"]["s"] - ep_len * c_step) / max(fits_work(recs["fits"]), 1.0)  # s per epoch-row
@@ -399,12 +398,9 @@ def reproject(trainer: dict, log=print) -> dict:
     for n, r in out["by_seeds"].items():
         if not isinstance(r.get("probes"), dict):
             continue
-        recs = r["probes"]["episodes"]
-        for i, name in enumerate(("none", "fits", "fits_rollouts")):
-            recs[name]["t_mid"] = r["window_end"] + (i + 0.5) * cfg.episode_length
         measured = [e for e in r["episodes"] if not e["fast_forward"]]
         r["phase_a"], r["phase_b"] = _phase(cfg, measured, 0, rs), _phase(cfg, measured, rs, r["window_end"])
-        project(cfg, r, recs, None if r is base else base.get("calibration"), log)
+        project(cfg, r, r["probes"]["episodes"], None if r is base else base.get("calibration"), log)
         out["run_60k_s"][n] = r["run_60k_s"]
     return out
 

@@ -207,12 +207,16 @@ class HostPhysics:
             share.result()
         return out.astype(np.float32).reshape(packed.shape[:-1] + (self.n_out,))
 
+    @staticmethod
+    def pack(state: HostState, ctrl: jax.Array, xfrc_applied: jax.Array) -> jax.Array:
+        """One env's row in STATE_IN's order."""
+        return jnp.concatenate([state.qpos, state.qvel, state.qacc_warmstart, ctrl,
+                                xfrc_applied.reshape(-1)]).astype(jnp.float32)
+
     def step(self, state: HostState, ctrl: jax.Array, xfrc_applied: jax.Array) -> HostState:
         """The jitted side: one callback with every vmapped env's row."""
-        packed = jnp.concatenate([state.qpos, state.qvel, state.qacc_warmstart, ctrl,
-                                  xfrc_applied.reshape(-1)]).astype(jnp.float32)
-        out = jax.pure_callback(self, jax.ShapeDtypeStruct((self.n_out,), jnp.float32), packed,
-                                vmap_method="broadcast_all")
+        out = jax.pure_callback(self, jax.ShapeDtypeStruct((self.n_out,), jnp.float32),
+                                self.pack(state, ctrl, xfrc_applied), vmap_method="broadcast_all")
         c = self._cols
         return HostState(qpos=out[c[0]:c[1]], qvel=out[c[1]:c[2]], qacc_warmstart=out[c[2]:c[3]])
 
