@@ -81,12 +81,13 @@ def _bench_rollouts(p: dict, out: dict) -> None:
         out[f"matmul{n}_tflops_{name}"] = 2 * n ** 3 / mm / 1e12
 
 
-def _bench_sac(p: dict, out: dict) -> None:
+def sac_case(p: dict, seeds: int, name: str, n: int):
+    """(fn, args): SAC variant `name` (SAC_VARIANTS) running n updates for `seeds` vmapped seeds
+    (one seed unbatched) on the trainer's batches from D_z and D_sim at real_ratio 0."""
     cfg = SACConfig(hidden=p["sac_hidden"], batch_size=p["batch_size"])
     cfg.validate()
-    n = p["n_updates"]
 
-    def sampler(real, sim):  # the trainer's batches: D_z and D_sim rows at real_ratio 0
+    def sampler(real, sim):
         return lambda k: buffer_sample_mixed(real, sim, k, cfg.batch_size, jnp.float32(0.0))
 
     def train(c):  # count traced
@@ -100,19 +101,26 @@ def _bench_sac(p: dict, out: dict) -> None:
             return sac_update(cfg, state, sampler(real, sim)(k_batch), k_update)
         return jax.lax.scan(body, state, jax.random.split(key, n))
 
-    variants = {"train": train(cfg), "train_chunk1": train(dataclasses.replace(cfg, updates_per_chunk=1)),
-                "scan": scan}
+    variants = {"train": lambda: train(cfg),
+                "train_chunk1": lambda: train(dataclasses.replace(cfg, updates_per_chunk=1)),
+                "scan": lambda: scan}
+    keys = jax.random.split(jax.random.key(seeds), seeds)
+    states = jax.vmap(lambda k: sac_init(k, cfg, OBS_DIM, ACT_DIM))(keys)
+    real = jax.vmap(lambda k: _random_buffer(k, p["d_sim"]))(keys)
+    sim = jax.vmap(lambda k: _random_buffer(jax.random.fold_in(k, 1), p["d_sim"]))(keys)
+    args = (states, real, sim, keys, jnp.full((seeds,), n, jnp.int32))
+    fn = variants[name]()
+    if seeds == 1:
+        return fn, jax.tree.map(lambda x: x[0], args)
+    return jax.vmap(fn), args
+
+
+def _bench_sac(p: dict, out: dict) -> None:
+    n = p["n_updates"]
     for seeds in p["seeds"]:
-        keys = jax.random.split(jax.random.key(seeds), seeds)
-        states = jax.vmap(lambda k: sac_init(k, cfg, OBS_DIM, ACT_DIM))(keys)
-        real = jax.vmap(lambda k: _random_buffer(k, p["d_sim"]))(keys)
-        sim = jax.vmap(lambda k: _random_buffer(jax.random.fold_in(k, 1), p["d_sim"]))(keys)
-        args = (states, real, sim, keys, jnp.full((seeds,), n, jnp.int32))
-        if seeds == 1:  # one seed unbatched
-            args = jax.tree.map(lambda x: x[0], args)
         for name in p["sac_variants"]:
-            fn = jax.jit(variants[name] if seeds == 1 else jax.vmap(variants[name]))
-            s = timed(fn, *args, max_s=float("inf"), repeats=max(1, p["repeats"] // 2))
+            fn, args = sac_case(p, seeds, name, n)
+            s = timed(jax.jit(fn), *args, max_s=float("inf"), repeats=max(1, p["repeats"] // 2))
             out[f"sac_{name}_us_per_update_{seeds}seed"] = 1e6 * s / n
 
 

@@ -100,29 +100,31 @@ def _grad_step_times(ens_cfg, fit_cfg, state, p):
     }
 
 
-def run(preset: str = "thesis") -> dict:
-    p = PRESETS[preset]
-    ens_cfg = EnsembleConfig(obs_dim=p["obs_dim"], act_dim=p["act_dim"],
-                             n_members=p["n_members"], hidden=p["hidden"])
-    base = FitConfig(batch_size=p["batch"], max_epochs=p["max_epochs"])
+def datasets(p: dict) -> dict:
+    """{"sub", "all"}: ((previous data, mask), (current data, mask)), current = previous + F new rows."""
     sample = _teacher(p)
-    init = jax.jit(ensemble_init, static_argnums=1)(jax.random.key(0), ens_cfg)
-    out = {"device": jax.devices()[0].device_kind, "preset": preset}
-    out.update(_grad_step_times(ens_cfg, base, init, p))
-
-    # datasets: previous (for the warm start) and current = previous + F new rows
     sub_prev = sample(jax.random.key(1), p["sub_rows"])
     sub_cur = jax.tree.map(lambda a, b: jnp.concatenate([a[p["sub_new"]:], b]), sub_prev,
                            sample(jax.random.key(2), p["sub_new"]))
     all_prev = sample(jax.random.key(3), p["all_rows"] - p["all_new"])
     all_cur = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), all_prev,
                            sample(jax.random.key(4), p["all_new"]))
-    cases = {
-        "sub": (_rows(sub_prev, p["sub_rows"], p["sub_rows"]),
-                _rows(sub_cur, p["sub_rows"], p["sub_rows"])),
-        "all": (_rows(all_prev, p["all_rows"] - p["all_new"], p["capacity"]),
-                _rows(all_cur, p["all_rows"], p["capacity"])),
-    }
+    return {"sub": (_rows(sub_prev, p["sub_rows"], p["sub_rows"]),
+                    _rows(sub_cur, p["sub_rows"], p["sub_rows"])),
+            "all": (_rows(all_prev, p["all_rows"] - p["all_new"], p["capacity"]),
+                    _rows(all_cur, p["all_rows"], p["capacity"]))}
+
+
+def run(preset: str = "thesis") -> dict:
+    p = PRESETS[preset]
+    ens_cfg = EnsembleConfig(obs_dim=p["obs_dim"], act_dim=p["act_dim"],
+                             n_members=p["n_members"], hidden=p["hidden"])
+    base = FitConfig(batch_size=p["batch"], max_epochs=p["max_epochs"])
+    init = jax.jit(ensemble_init, static_argnums=1)(jax.random.key(0), ens_cfg)
+    out = {"device": jax.devices()[0].device_kind, "preset": preset}
+    out.update(_grad_step_times(ens_cfg, base, init, p))
+
+    cases = datasets(p)
     fits = {}
 
     def jitted_fit(fit_cfg):

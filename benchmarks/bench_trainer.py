@@ -7,12 +7,15 @@ steps from scratch: phase A (steps before `rollout_start`: F = 10, then 100, SAC
 and phase B (the rest: model fits, M2AC rollouts and SAC on D_sim every F steps). Should the
 budget not reach the window's end and the probes, the rest of phase A only steps the env
 (fast-forward, no training). Later seed counts save phase A: they start at `rollout_start` from
-the base's state (run 0) copied S times with fresh keys, and run phase B only. Then three probe
+the base's state (run 0) copied S times with fresh keys, and run phase B only. Then four probe
 episodes with traced schedule overrides (no recompile) and the CUSUM threshold at infinity (the
 detector runs, no switch: the split assumes one context) split the time: no training period
 (c_step per env step), fits only (c_work per fit epoch-row, fit_work below, at the episode's own
-epochs), fits and rollouts (c_roll per rollout, the fits at their own epochs taken off); c_sac
-per SAC update is what phase B leaves. `probes.switched` names any record that switched.
+epochs), fits and rollouts (c_roll per rollout, the fits at their own epochs taken off), and all
+the work (c_sac per SAC update is what it leaves; from phase B in results saved before this
+probe existed). A switch in phase B (any run of the batch: a new context's F = 10 makes the
+whole batch train every 10 steps) therefore no longer enters c_sac. `probes.switched` names any
+record that switched.
 
 Projection of a whole run of T = cfg.total_steps steps (one context, no switch), with the
 schedule's periods k (context step n_k, u_k = round(eta * F) SAC updates, r_k = n_k >=
@@ -21,7 +24,7 @@ rollout_start):
                  [c_work * fit_work(n_k) + c_roll * r_k + u_k * c_sac]
     run_60k_s  = compile_s + init_s + phase A + phase B (measured) + cost(W, T)
 where W is the window's end and fit_work(n) is the rows each epoch touches times the epochs (a
-fit's rows are its static capacity when fit.scan_batches = 0, else its valid rows), epochs held
+fit's valid rows, at most its capacity and fit.max_epoch_rows), epochs held
 at the probes' mean (c_fit_s reports one fit at the probes' mid-point). Phase A is the measured
 time up to m (rollout_start, or where the fast-forward began; 0 for the later seed counts) plus
 cost(m, rollout_start) x calibration, the calibration being the measured part over its
@@ -89,7 +92,7 @@ def fit_work(cfg: Config, n: int, e_sub: float, e_all: float) -> float:
     """Epoch-rows of one period's fits at context step n (the fit cost model, see above)."""
     if not cfg.uses_models:
         return 0.0
-    rows = lambda cap: cap if cfg.fit.scan_batches == 0 else min(n, cap)
+    rows = lambda cap: min(n, cap, cfg.fit.max_epoch_rows or cap)
     cap_all = cfg.cusum.dataset_capacity
     if cfg.shared_model:
         return e_all * rows(cap_all)
@@ -175,7 +178,7 @@ def measure(cfg: Config, n_seeds: int, steps: int, probes: bool, deadline: Deadl
             break
         if t_now < rs and ff_from is None and eps:
             per_ep = max(e["s"] for e in (eps[1:] or eps))
-            left_eps = (steps - t_now) // ep_len + (3 if probes else 0)
+            left_eps = (steps - t_now) // ep_len + (len(PROBES) if probes else 0)
             if deadline.left() < left_eps * per_ep:
                 ff_from = t_now
                 log(f"[bench_trainer] seeds={n_seeds}: fast-forward from step {t_now} to {rs}")
@@ -218,22 +221,28 @@ def measure(cfg: Config, n_seeds: int, steps: int, probes: bool, deadline: Deadl
     return out, saved
 
 
+PROBES = ("none", "fits", "fits_rollouts", "all")  # the probe episodes, in order (docstring)
+
+
+def _probe_params(params, name: str):
+    """The traced parameters of probe `name`: its share of the work, one context."""
+    work = {"none": lambda p: p.replace(f_values=jnp.full_like(p.f_values, NEVER)),
+            "fits": lambda p: p.replace(eta_values=jnp.zeros_like(p.eta_values),
+                                        rollout_start=jnp.full_like(p.rollout_start, NEVER)),
+            "fits_rollouts": lambda p: p.replace(eta_values=jnp.zeros_like(p.eta_values)),
+            "all": lambda p: p}[name](params)
+    # the cost split assumes one context: CUSUM runs as always but never switches in the probes
+    return work.replace(cusum=work.cusum.replace(h=jnp.full_like(work.cusum.h, jnp.inf)))
+
+
 def _probes(cfg, out, chunk, state, params, deadline, calibration, log) -> None:
     """The probe episodes and the projection (module docstring), into `out`."""
-    # the cost split assumes one context: CUSUM runs as always but never switches in the probes
-    one_context = params.cusum.replace(h=jnp.full_like(params.cusum.h, jnp.inf))
-    variants = {
-        "none": params.replace(f_values=jnp.full_like(params.f_values, NEVER)),
-        "fits": params.replace(eta_values=jnp.zeros_like(params.eta_values),
-                               rollout_start=jnp.full_like(params.rollout_start, NEVER)),
-        "fits_rollouts": params.replace(eta_values=jnp.zeros_like(params.eta_values)),
-    }
     recs = {}
-    for name, p in variants.items():
+    for name in PROBES:
         if deadline.over():
             out["probes"] = f"skipped: time budget spent before probe {name!r}"
             return
-        state, recs[name] = chunk(state, p.replace(cusum=one_context))
+        state, recs[name] = chunk(state, _probe_params(params, name))
     project(cfg, out, recs, calibration, log)
 
 
@@ -250,8 +259,9 @@ def project(cfg, out, recs: dict, calibration, log=print) -> None:
     c_work = (recs["fits"]["s"] - ep_len * c_step) / max(fits_work(recs["fits"]), 1.0)  # s per epoch-row
     fr = recs["fits_rollouts"]
     c_roll = (fr["s"] - ep_len * c_step - c_work * fits_work(fr)) / max(fr["rollouts"], 1)
-    c_sac = ((b["s"] - b["steps"] * c_step - c_work * fits_work(b) - b["rollouts"] * c_roll)
-             / max(b["sac_updates"], 1))
+    w = recs.get("all", b)  # the one-context probe of all the work (phase B in older results)
+    c_sac = ((w["s"] - w.get("steps", ep_len) * c_step - c_work * fits_work(w) - w["rollouts"] * c_roll)
+             / max(w["sac_updates"], 1))
     e_sub = float(np.mean([recs[k]["fit_epochs"] for k in ("fits", "fits_rollouts")]))
     e_all = float(np.mean([recs[k]["fit_epochs_cusum"] for k in ("fits", "fits_rollouts")]))
     c_fit = c_work * fit_work(cfg, window + 2 * ep_len, e_sub, e_all)  # one fit at the probes' mid-point

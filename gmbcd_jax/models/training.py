@@ -16,19 +16,19 @@ computation.
 
 Layout (chosen for GPU, where every iteration of a dynamic-length loop costs a device-to-host
 sync while a static-length scan does not): an epoch-level `while_loop` (one sync per epoch), and
-inside it the epoch's minibatches as static-length `lax.scan`s of `scan_batches` steps, run
-ceil(n_batches / scan_batches) times by a `fori_loop`. Minibatches past the epoch's end are
-masked out (computed, but no parameter or Adam update), so a chunk wastes at most
-scan_batches - 1 steps an epoch. One static scan sized from R (scan_batches = 0) wastes the
-steps of every missing row, which for D of a part-filled buffer is most of them (CPU, 4 x 200,
-4096 valid rows of R = 20000: 3.4 s an epoch against 1.2 s with chunks of 8); the default 16
-keeps D_sub (R = 4096, 13 minibatches) in one static scan and costs D one sync per 16 steps.
-`jax.vmap` batches both loops; a finished seed's carry is left untouched (JAX selects the old
-carry where a batched loop's predicate is false).
+inside it the epoch's minibatches, ceil(n_epoch / batch_size) of them (the last one part-filled,
+its missing rows weighted 0). An epoch of at most `scan_batches` minibatches (D_sub: 4096 rows,
+13 minibatches) is one static `lax.scan` over its capacity, the steps past its end computed but
+masked (no parameter or Adam update); a longer one (all of D_z) runs static scans of
+`scan_batches` steps by a `fori_loop`, then its remainder one step at a time, so no step is
+padded (H100, 60000 rows, 215 minibatches: 3.5% faster than padding the last scan). 0 makes the
+scan an epoch's whole capacity (always masked). `jax.vmap` batches the loops; a seed whose loop
+has ended keeps its carry (JAX selects the old carry where a batched loop's predicate is false).
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Callable
 
@@ -160,7 +160,6 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
         epoch_cap = min(train_cap, fit_cfg.max_epoch_rows or train_cap)
         n_steps = -(-epoch_cap // bs)                             # minibatches of a full epoch
         chunk = n_steps if fit_cfg.scan_batches == 0 else min(fit_cfg.scan_batches, n_steps)
-        n_chunks_cap = -(-n_steps // chunk)
 
         x = jnp.where(mask[:, None], model_inputs(data.obs, data.action), 0.0)
         y = jnp.where(mask[:, None], model_targets(data.obs, data.reward, data.next_obs), 0.0)
@@ -192,19 +191,19 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
             members_pos = jnp.broadcast_to(train_pos, (n_mem, train_cap))
         in_epoch = jnp.arange(train_cap) < n_train
         n_epoch = jnp.minimum(n_train, epoch_cap)                 # rows each epoch trains on
-        step_w = (jnp.arange(n_chunks_cap * chunk * bs) < n_epoch).astype(x.dtype)
-        step_w = step_w.reshape(n_chunks_cap * chunk, bs)
-        n_chunks = (-(-n_epoch // bs) + chunk - 1) // chunk
+        step_w = (jnp.arange(n_steps * bs) < n_epoch).astype(x.dtype).reshape(n_steps, bs)
+        n_real = -(-n_epoch // bs)                                # minibatches of this epoch
 
-        def sgd_step(carry, inp):
+        def sgd_step(carry, inp, masked=False):
             params, opt_state, nll_sum = carry
             pos, w = inp                                          # [N, B], [B]
             (_, nll), grads = grad_fn(params, normalizer, x[pos], y[pos], w)
             updates, new_opt = opt.update(grads, opt_state, params)
-            active = w[0] > 0
-            params = _select(active, optax.apply_updates(params, updates), params)
-            opt_state = _select(active, new_opt, opt_state)
-            return (params, opt_state, nll_sum + nll * w.sum()), None
+            new_params = optax.apply_updates(params, updates)
+            if masked:  # a step past the epoch's end leaves parameters and moments as they were
+                active = w[0] > 0
+                new_params, new_opt = _select(active, new_params, params), _select(active, new_opt, opt_state)
+            return (new_params, new_opt, nll_sum + nll * w.sum()), None
 
         def epoch_rows(key):
             """[N, epoch_cap] positions into members_pos: every training row in random order
@@ -219,18 +218,21 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
         def epoch(c):
             perm = epoch_rows(jax.random.fold_in(k_loop, c["epoch"]))
             pos = jnp.take_along_axis(members_pos, perm, axis=1)
-            pos = jnp.pad(pos, ((0, 0), (0, n_chunks_cap * chunk * bs - epoch_cap)))
-            pos = pos.reshape(n_mem, -1, bs).swapaxes(0, 1)
+            pos = jnp.pad(pos, ((0, 0), (0, n_steps * bs - epoch_cap)))
+            pos = pos.reshape(n_mem, n_steps, bs).swapaxes(0, 1)   # [n_steps, N, B]
+
             carry = (c["params"], c["opt"], jnp.zeros(n_mem))
+            if chunk == n_steps:  # one static scan, masked past the epoch's end
+                carry = jax.lax.scan(functools.partial(sgd_step, masked=True), carry, (pos, step_w))[0]
+            else:  # static scans of full chunks, then the remainder step by step
+                def run_chunk(i, carry):
+                    sl = lambda a: jax.lax.dynamic_slice_in_dim(a, i * chunk, chunk)
+                    return jax.lax.scan(sgd_step, carry, (sl(pos), sl(step_w)))[0]
 
-            def run_chunk(i, carry):
-                sl = lambda a: jax.lax.dynamic_slice_in_dim(a, i * chunk, chunk)
-                return jax.lax.scan(sgd_step, carry, (sl(pos), sl(step_w)))[0]
-
-            if n_chunks_cap == 1:
-                carry = run_chunk(0, carry)
-            else:
-                carry = jax.lax.fori_loop(0, n_chunks, run_chunk, carry)
+                n_full = n_real // chunk
+                carry = jax.lax.fori_loop(0, n_full, run_chunk, carry)
+                carry = jax.lax.fori_loop(n_full * chunk, n_real,
+                                          lambda i, carry: sgd_step(carry, (pos[i], step_w[i]))[0], carry)
             params, opt_state, nll_sum = carry
 
             h = holdout_nll(params)

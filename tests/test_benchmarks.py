@@ -1,0 +1,78 @@
+"""The benchmark harness's arithmetic: the trainer's cost split and projection, the profile's
+kernel summary (synthetic inputs with known answers; no device, no trainer run)."""
+import pytest
+
+from benchmarks import bench_trainer as bt
+from benchmarks.kernel_profile import kernel_summary
+
+C_STEP, C_WORK, C_ROLL, C_SAC = 1.1e-3, 3e-8, 0.04, 1.4e-4  # the costs the records are built from
+E_SUB, E_ALL = 12.0, 9.0                                     # epochs per fit
+
+
+def _record(cfg, t_end, fits=True, rollouts=True, sac=True):
+    """A probe episode ending at t_end whose time is exactly the cost model's, at these costs."""
+    c = bt.schedule_counts(cfg, t_end - cfg.episode_length, t_end)
+    r = {"t_end": t_end, "switches": 0.0, "fit_epochs": E_SUB, "fit_epochs_cusum": E_ALL,
+         "fits": c["fits"] if fits else 0, "rollouts": c["rollouts"] if rollouts else 0,
+         "sac_updates": c["sac_updates"] if sac else 0}
+    mid = t_end - cfg.episode_length // 2
+    r["s"] = (cfg.episode_length * C_STEP + C_WORK * r["fits"] * bt.fit_work(cfg, mid, E_SUB, E_ALL)
+              + C_ROLL * r["rollouts"] + C_SAC * r["sac_updates"])
+    return r
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return bt.config("thesis")
+
+
+def _result(cfg, phase_b_extra_s):
+    window = 6000
+    b = dict(_record(cfg, window), steps=cfg.episode_length)
+    b["s"] += phase_b_extra_s  # e.g. a context switch in one run of the batch
+    out = {"seeds": 8, "compile_s": 50.0, "init_s": 10.0, "window_end": window, "phase_b": b,
+           "phase_a": {"s": 30.0}, "phase_a_measured_to": cfg.schedule.rollout_start}
+    recs = {"none": _record(cfg, 7000, fits=False, rollouts=False, sac=False),
+            "fits": _record(cfg, 8000, rollouts=False, sac=False),
+            "fits_rollouts": _record(cfg, 9000, sac=False), "all": _record(cfg, 10000)}
+    return out, recs
+
+
+def test_projection_recovers_the_costs_and_sums_the_schedule(cfg):
+    """c_step, c_work, c_roll and c_sac come back exactly, also when phase B holds time outside
+    the model (a switch): c_sac is read from the one-context probe of all the work. The 60K
+    projection equals compile + init + phase A + phase B + every later period's cost."""
+    out, recs = _result(cfg, phase_b_extra_s=5.0)
+    bt.project(cfg, out, recs, calibration=None, log=lambda *a: None)
+    p = out["probes"]
+    assert p["c_step_ms"] == pytest.approx(1e3 * C_STEP, rel=1e-9)
+    assert p["c_rollout_s"] == pytest.approx(C_ROLL, rel=1e-6)
+    assert p["c_sac_update_ms"] == pytest.approx(1e3 * C_SAC, rel=1e-6)
+    assert p["negative"] == [] and p["switched"] == []
+    rest = sum(C_WORK * bt.fit_work(cfg, n, E_SUB, E_ALL) + C_ROLL * r + u * C_SAC
+               for n, _, _, u, r in bt.schedule_periods(cfg, 6000, cfg.total_steps))
+    rest += (cfg.total_steps - 6000) * C_STEP
+    expected = 50.0 + 10.0 + 30.0 + out["phase_b"]["s"] + rest
+    assert out["run_60k_s"] == pytest.approx(expected, rel=1e-6)
+    # without the probe (results saved before it existed) the switch's 5 s land in c_sac
+    old, recs = _result(cfg, phase_b_extra_s=5.0)
+    del recs["all"]
+    bt.project(cfg, old, recs, calibration=None, log=lambda *a: None)
+    b = old["phase_b"]
+    assert old["probes"]["c_sac_update_ms"] == pytest.approx(1e3 * (C_SAC + 5.0 / b["sac_updates"]), rel=1e-6)
+
+
+def test_kernel_summary_counts_device_kernels_and_their_union():
+    meta = [{"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/device:GPU:0"}},
+            {"ph": "M", "pid": 2, "name": "process_name", "args": {"name": "/host:CPU"}}]
+    x = lambda pid, ts, dur, name: {"ph": "X", "pid": pid, "tid": 0, "ts": ts, "dur": dur, "name": name}
+    events = meta + [x(1, 0, 10, "gemm_fusion_dot_1"), x(1, 5, 10, "loop_add_fusion"),
+                     x(1, 20, 5, "gemm_fusion_dot_1"), x(1, 30, 2, "memcpy32_post"),
+                     x(2, 0, 100, "host work")]
+    s = kernel_summary(events, top=2)
+    assert s["launches"] == 4
+    assert s["busy_s"] == pytest.approx(22e-6)          # [0, 15] + [20, 25] + [30, 32]
+    assert s["device_span_s"] == pytest.approx(32e-6)
+    assert s["class_us"] == {"gemm": 15.0, "loop": 10.0, "copy": 2.0}
+    assert s["top"] == [{"name": "gemm_fusion_dot_1", "us": 15.0, "n": 2},
+                        {"name": "loop_add_fusion", "us": 10.0, "n": 1}]
