@@ -224,7 +224,7 @@ def measure(cfg: Config, n_seeds: int, steps: int, probes: bool, deadline: Deadl
 PROBES = ("none", "fits", "fits_rollouts", "all")  # the probe episodes, in order (docstring)
 
 
-def _probe_params(params, name: str):
+def probe_params(params, name: str):
     """The traced parameters of probe `name`: its share of the work, one context."""
     work = {"none": lambda p: p.replace(f_values=jnp.full_like(p.f_values, NEVER)),
             "fits": lambda p: p.replace(eta_values=jnp.zeros_like(p.eta_values),
@@ -242,7 +242,7 @@ def _probes(cfg, out, chunk, state, params, deadline, calibration, log) -> None:
         if deadline.over():
             out["probes"] = f"skipped: time budget spent before probe {name!r}"
             return
-        state, recs[name] = chunk(state, _probe_params(params, name))
+        state, recs[name] = chunk(state, probe_params(params, name))
     project(cfg, out, recs, calibration, log)
 
 

@@ -1,15 +1,17 @@
 """Where a jitted computation spends its device time: kernels by total time, from a profiler trace.
 
-`python -m benchmarks.kernel_profile [CASE ...] [--seeds 1,8] [--top 25]` runs each case (thesis sizes,
-vmapped over seeds) once to compile and warm up, then once under `jax.profiler.trace`, and prints
-JSON: wall seconds, device busy seconds (the union of the device's kernel intervals), kernel
-launches, time by kernel class (gemm, copy, XLA's fusion kinds) and the kernels of most total
-time.
+`python -m benchmarks.kernel_profile [CASE ...] [--seeds 1,8] [--top 25] [--out PATH]` runs each
+case (thesis sizes, vmapped over seeds) once to compile and warm up, once timed, then once under
+`jax.profiler.trace`, and prints JSON (also written to --out): wall seconds, device busy seconds
+(the union of the device's kernel intervals), kernel launches, time by kernel class (gemm, copy,
+XLA's fusion kinds) and the kernels of most total time.
 Busy close to wall means the kernels' own run time is the cost; busy far below it, their
 launches and the gaps between them.
 
 Cases: sac (sac_train, 256 updates on the trainer's mixed batches), fit_sub and fit_all (3
-epochs of a convergence fit on D_sub = 4096 rows, and on 60000 rows of a 100000-row buffer).
+epochs of a convergence fit on D_sub = 4096 rows, and on 60000 rows of a 100000-row buffer),
+env_steps (the trainer's first episode with no training period, `physics="mujoco_c"`: the env
+step with nothing due, host callbacks included; needs brax and MuJoCo).
 """
 from __future__ import annotations
 
@@ -26,9 +28,11 @@ import time
 
 import jax
 
-from benchmarks import bench_agent, bench_models
+from benchmarks import bench_agent, bench_models, bench_trainer
 from gmbcd_jax.models.ensemble import EnsembleConfig, ensemble_init
+from gmbcd_jax.envs.schedules import builtin
 from gmbcd_jax.models.training import FitConfig, make_fit
+from gmbcd_jax.trainer.runner import BatchRun
 
 SAC_UPDATES = 256
 FIT_EPOCHS = 3
@@ -52,7 +56,15 @@ def _fit_case(name: str):
     return build
 
 
-CASES = {"sac": _sac_case, "fit_sub": _fit_case("sub"), "fit_all": _fit_case("all")}
+def _env_steps_case(seeds: int):
+    cfg = bench_trainer.config("thesis", overrides={"env": {"physics": "mujoco_c"}})
+    batch = BatchRun(cfg, builtin("drift_leg", cfg.total_steps), list(range(seeds)))
+    params = bench_trainer.probe_params(batch.params, "none")
+    return batch.chunk(1), (batch.init(), params), {"env_steps": cfg.episode_length}
+
+
+CASES = {"sac": _sac_case, "fit_sub": _fit_case("sub"), "fit_all": _fit_case("all"),
+         "env_steps": _env_steps_case}
 
 
 def _device_pids(meta: list) -> set:
@@ -96,11 +108,18 @@ def kernel_summary(events: list, top: int) -> dict:
 
 
 def profile(fn, args, top: int, save: str | None = None) -> dict:
-    """Wall and kernel summary of one warm call of jit(fn)(*args); the trace is copied to save."""
+    """Wall time of a warm call of jit(fn)(*args), untraced and traced, and the traced call's
+    kernel summary (Python calls untraced: host callbacks keep their cost); the trace is
+    copied to save."""
     jitted = jax.jit(fn)
     jax.block_until_ready(jitted(*args))
+    t0 = time.perf_counter()
+    jax.block_until_ready(jitted(*args))
+    untraced = time.perf_counter() - t0
+    options = jax.profiler.ProfileOptions()
+    options.python_tracer_level = 0
     with tempfile.TemporaryDirectory() as d:
-        with jax.profiler.trace(d, create_perfetto_trace=True):
+        with jax.profiler.trace(d, create_perfetto_trace=True, profiler_options=options):
             t0 = time.perf_counter()
             jax.block_until_ready(jitted(*args))
             wall = time.perf_counter() - t0
@@ -110,7 +129,8 @@ def profile(fn, args, top: int, save: str | None = None) -> dict:
         with gzip.open(path) as f:
             events = json.load(f)["traceEvents"]
     names = sorted({e["args"]["name"] for e in events if e.get("name") == "process_name"})
-    return {"wall_s": wall, "processes": names, **kernel_summary(events, top)}
+    return {"wall_s": wall, "untraced_wall_s": untraced, "processes": names,
+            **kernel_summary(events, top)}
 
 
 def main(argv=None) -> dict:
@@ -119,6 +139,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--seeds", default="1,8")
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--save-dir", help="where to copy each case's perfetto trace")
+    ap.add_argument("--out", help="also write the JSON here")
     a = ap.parse_args(argv)
     for case in a.cases:
         if case not in CASES:
@@ -131,8 +152,11 @@ def main(argv=None) -> dict:
             save = a.save_dir and os.path.join(a.save_dir, f"trace_{case}_{seeds}.json.gz")
             r = profile(fn, args, a.top, save)
             out[f"{case}_{seeds}seed"] = {**units, **r}
-            print(f"[profile] {case} x{seeds}: wall {r['wall_s']:.4f} s, busy {r['busy_s']:.4f} s, "
-                  f"{r['launches']} launches", file=sys.stderr, flush=True)
+            print(f"[profile] {case} x{seeds}: wall {r['wall_s']:.4f} s ({r['untraced_wall_s']:.4f} s "
+                  f"untraced), busy {r['busy_s']:.4f} s, {r['launches']} launches", file=sys.stderr, flush=True)
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(out, f, indent=1)
     return out
 
 

@@ -9,7 +9,8 @@ import pytest
 from gmbcd_jax.buffers import Transition, buffer_add_batch
 from gmbcd_jax.detection import (CusumConfig, context_log_likelihoods, cusum_update, detect_step,
                                  library_init, live_slot, new_hypothesis_log_prob,
-                                 record_transition, set_live_slot, slot_init, switch_context)
+                                 record_transition, set_live_fields, set_live_slot, slot_init,
+                                 switch_context)
 from gmbcd_jax.models.ensemble import (EnsembleConfig, EnsembleState, Normalizer, ensemble_init,
                                        gaussian_log_prob)
 from gmbcd_jax.validation import ConfigError
@@ -281,6 +282,22 @@ def test_new_context_then_recall_known_bit_for_bit():
     assert tree_equal(slot_of(lib3, 0), saved)  # parameters, agent, dataset, counters
     assert slot_of(lib3, 1).data.count == 8 - i - BASE.n_drop
     np.testing.assert_array_equal(lib3.W, 0.0)
+
+
+def test_set_live_fields_writes_only_the_named_fields_of_the_live_slot():
+    """The trainer's write-back after a training period: the live slot's models and counter
+    change; its dataset, its other fields and every other slot are left as they were."""
+    m = models()
+    lib = make_library()
+    lib = lib.replace(z=jnp.int32(1))
+    out = set_live_fields(lib, cusum_model=m["B"], since_train=jnp.int32(0))
+    assert tree_equal(slot_of(out, 1).cusum_model, m["B"]) and slot_of(out, 1).since_train == 0
+    for k in (0, 2):
+        assert tree_equal(slot_of(out, k), slot_of(lib, k))
+    for field in ("rollout_model", "agent", "data", "steps"):
+        assert tree_equal(getattr(out.slots, field), getattr(lib.slots, field))
+    whole = set_live_slot(lib, live_slot(lib).replace(cusum_model=m["B"], since_train=jnp.int32(0)))
+    assert tree_equal(out, whole)
 
 
 def test_switch_to_new_copies_live_and_takes_fresh_cusum():

@@ -4,9 +4,9 @@ from gmbcd_jax.detection.cusum import (CusumConfig, CusumParams, context_log_lik
                                        ensemble_disagreement, new_hypothesis_log_prob)
 from gmbcd_jax.detection.library import (ContextSlot, DetectionEvent, Library, detect_step,
                                          library_init, live_slot, record_transition,
-                                         set_live_slot, slot_init, switch_context)
+                                         set_live_fields, set_live_slot, slot_init, switch_context)
 
 __all__ = ["CusumConfig", "CusumParams", "context_log_likelihoods", "cusum_decide",
            "cusum_statistics", "cusum_update", "ensemble_disagreement", "new_hypothesis_log_prob",
            "ContextSlot", "DetectionEvent", "Library", "detect_step", "library_init", "live_slot",
-           "record_transition", "set_live_slot", "slot_init", "switch_context"]
+           "record_transition", "set_live_fields", "set_live_slot", "slot_init", "switch_context"]

@@ -6,6 +6,7 @@ array updates (no Python control flow on traced values), so it works under jit a
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -81,7 +82,16 @@ def live_slot(lib: Library) -> ContextSlot:
 
 
 def set_live_slot(lib: Library, slot: ContextSlot) -> Library:
-    return lib.replace(slots=jax.tree.map(lambda xs, x: xs.at[lib.z].set(x), lib.slots, slot))
+    return set_live_fields(lib, **{f.name: getattr(slot, f.name) for f in dataclasses.fields(slot)})
+
+
+def set_live_fields(lib: Library, **fields) -> Library:
+    """The live slot's named fields set to the given values; the others are left untouched (a
+    field left out is not written at all: under a `lax.cond`, a branch that writes the datasets
+    back makes XLA copy them on every call of the branch that does not)."""
+    put = lambda xs, x: xs.at[lib.z].set(x)
+    return lib.replace(slots=lib.slots.replace(
+        **{k: jax.tree.map(put, getattr(lib.slots, k), v) for k, v in fields.items()}))
 
 
 def record_transition(lib: Library, item: Transition) -> Library:

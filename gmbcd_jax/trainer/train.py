@@ -26,7 +26,7 @@ from gmbcd_jax.buffers import (RingBuffer, Transition, buffer_add_batch, buffer_
 from gmbcd_jax.config import Config
 from gmbcd_jax.detection.cusum import CusumParams
 from gmbcd_jax.detection.library import (Library, detect_step, library_init, live_slot,
-                                         record_transition, set_live_slot, slot_init)
+                                         record_transition, set_live_fields, slot_init)
 from gmbcd_jax.envs.halfcheetah import EnvState, NonStationaryHalfCheetah
 from gmbcd_jax.envs.schedules import Scenario, params_at
 from gmbcd_jax.models.ensemble import EnsembleState, ensemble_init
@@ -242,12 +242,12 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
                         n_sac_calls=(n_updates > 0).astype(jnp.int32), q_loss=sac_m["q_loss"],
                         policy_loss=sac_m["policy_loss"], alpha=sac_m["alpha"], entropy=sac_m["entropy"])
         acc["nonfinite"] = acc["nonfinite"] | faults
-        slot = slot.replace(rollout_model=rollout_model, cusum_model=cusum_model, agent=agent,
-                            since_train=jnp.int32(0))
         totals = {"fits": rs.totals["fits"] + cfg.uses_models,
                   "rollouts": rs.totals["rollouts"] + (cfg.uses_models & started),
                   "sac_updates": rs.totals["sac_updates"] + n_updates}
-        return rs.replace(lib=set_live_slot(lib, slot), sim=sim, acc=acc, totals=totals)
+        lib = set_live_fields(lib, rollout_model=rollout_model, cusum_model=cusum_model, agent=agent,
+                              since_train=jnp.int32(0))  # D_z is read, never written, here
+        return rs.replace(lib=lib, sim=sim, acc=acc, totals=totals)
 
     # ---- one real step --------------------------------------------------------------------------
 
