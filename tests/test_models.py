@@ -277,7 +277,8 @@ def test_vmap_over_seeds_equals_separate_fits(fit, data, init):
 
 
 def test_epoch_layout_does_not_change_training(fit, data, init):
-    """One static scan per epoch (scan_batches=0) = chunks of 16 with a masked tail (default)."""
+    """One masked static scan per epoch (scan_batches=0) = the default: chunks of 16, then the
+    remainder one step at a time."""
     assert FIT_CFG.scan_batches == 16 and -(-800 // FIT_CFG.batch_size) == 25
     mask = jnp.arange(ROWS) < 900
     whole = jax.jit(make_fit(CFG, dataclasses.replace(FIT_CFG, scan_batches=0)))
