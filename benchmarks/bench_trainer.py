@@ -112,6 +112,13 @@ def _episode_record(m, seconds: float) -> dict:
             "return": float(np.asarray(m.ret).mean()), "nonfinite": bool(np.asarray(m.nonfinite).any())}
 
 
+def phases(cfg: Config, eps: list[dict], window_end: int) -> tuple[dict, dict]:
+    """Phase A (before rollout_start) and phase B (to window_end) of a run's measured episodes
+    (fast-forwarded ones left out)."""
+    measured, rs = [e for e in eps if not e["fast_forward"]], cfg.schedule.rollout_start
+    return _phase(cfg, measured, 0, rs), _phase(cfg, measured, rs, window_end)
+
+
 def _phase(cfg: Config, eps: list[dict], start: int, end: int) -> dict:
     eps = [e for e in eps if start < e["t_end"] <= end]
     if not eps:
@@ -192,11 +199,10 @@ def measure(cfg: Config, n_seeds: int, steps: int, probes: bool, deadline: Deadl
             saved = jax.block_until_ready(jax.tree.map(lambda x: jnp.copy(x[:1]), keyless))
         log(f"[bench_trainer] seeds={n_seeds} t={t_now}: {rec['s']:.2f}s fits={rec['fits']:.0f} "
             f"rollouts={rec['rollouts']:.0f} sac={rec['sac_updates']:.0f}" + (" (fast-forward)" if fast else ""))
-    measured = [e for e in eps if not e["fast_forward"]]
     out["episodes"] = eps
     out["window_end"], out["window_s"] = t_now, sum(e["s"] for e in eps)
     out["first_chunk_s"] = eps[0]["s"] if eps else None
-    out["phase_a"], out["phase_b"] = _phase(cfg, measured, 0, rs), _phase(cfg, measured, rs, t_now)
+    out["phase_a"], out["phase_b"] = phases(cfg, eps, t_now)
     out["phase_a_measured_to"] = ff_from if ff_from is not None else (min(t_now, rs) if base is None else 0)
     out["totals_per_run"] = {k: float(np.asarray(v).mean()) for k, v in jax.device_get(state.totals).items()}
     total, b = cfg.total_steps, out["phase_b"]
@@ -403,13 +409,12 @@ def reproject(trainer: dict, log=print) -> dict:
     """A saved trainer part with its projections recomputed by this module's cost model (from
     its recorded episodes and probes: no device needed); seed counts without probes are left."""
     cfg = config(trainer["preset"], trainer["algorithm"], trainer.get("overrides") or None)
-    rs, out = cfg.schedule.rollout_start, json.loads(json.dumps(trainer))
+    out = json.loads(json.dumps(trainer))
     base = out["by_seeds"].get(str(min(int(k) for k in out["by_seeds"])))
     for n, r in out["by_seeds"].items():
         if not isinstance(r.get("probes"), dict):
             continue
-        measured = [e for e in r["episodes"] if not e["fast_forward"]]
-        r["phase_a"], r["phase_b"] = _phase(cfg, measured, 0, rs), _phase(cfg, measured, rs, r["window_end"])
+        r["phase_a"], r["phase_b"] = phases(cfg, r["episodes"], r["window_end"])
         project(cfg, r, r["probes"]["episodes"], None if r is base else base.get("calibration"), log)
         out["run_60k_s"][n] = r["run_60k_s"]
     return out
