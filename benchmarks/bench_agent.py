@@ -53,29 +53,40 @@ def _mlp_flops(sizes) -> int:
     return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
 
 
-def _bench_rollouts(p: dict, out: dict) -> None:
+def rollout_case(p: dict, seeds: int, model_dtype: str = "float32"):
+    """(fn, args, flops per call): one M2AC rollout call for `seeds` vmapped seeds, each with its
+    own ensemble, policy and start buffer (one seed unbatched)."""
     ens = EnsembleConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, n_members=p["n_members"],
                          hidden=p["model_hidden"])
     sac = SACConfig(hidden=p["sac_hidden"])
-    keys = jax.random.split(jax.random.key(0), 4)
-    model = ensemble_init(keys[0], ens)
-    policy = sac_init(keys[1], sac, OBS_DIM, ACT_DIM).policy_params
-    data = _random_buffer(keys[2], p["data_size"])
+    m2ac = M2ACConfig(n_starts=p["n_starts"], horizon=p["horizon"], model_dtype=model_dtype)
+    for cfg in (ens, m2ac, sac):
+        cfg.validate()
+
+    def one(k):
+        k = jax.random.split(k, 4)
+        return (ensemble_init(k[0], ens), sac_init(k[1], sac, OBS_DIM, ACT_DIM).policy_params,
+                _random_buffer(k[2], p["data_size"]), k[3])
+
     per_sample = (ens.n_members * _mlp_flops((ens.in_dim, *ens.hidden, 2 * ens.out_dim))
                   + _mlp_flops((OBS_DIM, *sac.hidden, 2 * ACT_DIM)))
-    flops = p["horizon"] * p["n_starts"] * per_sample
-    out["rollout_gflop_per_call"] = flops / 1e9
+    flops = seeds * p["horizon"] * p["n_starts"] * per_sample
+    fn = lambda m, pp, d, k: m2ac_rollout(ens, m2ac, sac, m, pp, d, k)
+    if seeds == 1:
+        return fn, one(jax.random.key(0)), flops
+    return jax.vmap(fn), jax.vmap(one)(jax.random.split(jax.random.key(0), seeds)), flops
+
+
+def _bench_rollouts(p: dict, out: dict) -> None:
     n = p["matmul_n"]
-    a = jax.random.normal(keys[3], (n, n))
+    a = jax.random.normal(jax.random.key(3), (n, n))
     for name, precision, model_dtype in p["variants"]:
-        m2ac = M2ACConfig(n_starts=p["n_starts"], horizon=p["horizon"], model_dtype=model_dtype)
-        for cfg in (ens, m2ac, sac):
-            cfg.validate()
+        fn, args, flops = rollout_case(p, 1, model_dtype)
         with jax.default_matmul_precision(precision):
-            fn = jax.jit(lambda m, pp, d, k: m2ac_rollout(ens, m2ac, sac, m, pp, d, k))
-            s = timed(fn, model, policy, data, keys[3], max_s=float("inf"), repeats=p["repeats"])
+            s = timed(jax.jit(fn), *args, max_s=float("inf"), repeats=p["repeats"])
             x = a.astype(jnp.bfloat16) if model_dtype == "bfloat16" else a
             mm = timed(jax.jit(lambda x: x @ x), x, max_s=float("inf"), repeats=p["repeats"])
+        out["rollout_gflop_per_call"] = flops / 1e9
         out[f"rollout_ms_{name}"] = 1e3 * s
         out[f"rollout_tflops_{name}"] = flops / s / 1e12
         out[f"matmul{n}_tflops_{name}"] = 2 * n ** 3 / mm / 1e12

@@ -6,8 +6,10 @@ compiled ahead (lower_s, compile_only_s). The first seed count (the base) runs `
 steps from scratch: phase A (steps before `rollout_start`: F = 10, then 100, SAC on real data)
 and phase B (the rest: model fits, M2AC rollouts and SAC on D_sim every F steps). Should the
 budget not reach the window's end and the probes, the rest of phase A only steps the env
-(fast-forward, no training). Later seed counts save phase A: they start at `rollout_start` from
-the base's state (run 0) copied S times with fresh keys, and run phase B only. Then four probe
+(fast-forward, no training), unless the window is the whole run (`steps` = total_steps: the
+run is measured, `run_60k_measured`, or stops at the budget, `truncated`). Later seed counts
+save phase A: they start at `rollout_start` from the base's state (run 0) copied S times with
+fresh keys, and run phase B only. Then four probe
 episodes with traced schedule overrides (no recompile) and the CUSUM threshold at infinity (the
 detector runs, no switch: the split assumes one context) split the time: no training period
 (c_step per env step), fits only (c_work per fit epoch-row, fit_work below, at the episode's own
@@ -176,6 +178,7 @@ def measure(cfg: Config, n_seeds: int, steps: int, probes: bool, deadline: Deadl
 
     # Phase A's episodes run with the schedule unless the budget would then not reach the end of
     # the window and the probes: the rest of phase A then only steps the env (fast-forward).
+    # A window of the whole run is measured as it runs, to its end or to the budget.
     no_training = batch.params.replace(f_values=jnp.full_like(batch.params.f_values, NEVER))
     eps, saved, ff_from = [], None, None
     t_now = 0 if base is None else rs
@@ -183,7 +186,7 @@ def measure(cfg: Config, n_seeds: int, steps: int, probes: bool, deadline: Deadl
         if deadline.over():
             out["truncated"] = f"time budget spent at step {t_now}"
             break
-        if t_now < rs and ff_from is None and eps:
+        if t_now < rs and ff_from is None and eps and steps < cfg.total_steps:
             per_ep = max(e["s"] for e in (eps[1:] or eps))
             left_eps = (steps - t_now) // ep_len + (len(PROBES) if probes else 0)
             if deadline.left() < left_eps * per_ep:

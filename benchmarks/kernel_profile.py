@@ -10,8 +10,10 @@ launches and the gaps between them.
 
 Cases: sac (sac_train, 256 updates on the trainer's mixed batches), fit_sub and fit_all (3
 epochs of a convergence fit on D_sub = 4096 rows, and on 60000 rows of a 100000-row buffer),
-env_steps (the trainer's first episode with no training period, `physics="mujoco_c"`: the env
-step with nothing due, host callbacks included; needs brax and MuJoCo).
+rollout and rollout_bf16 (one M2AC rollout call, members in float32 or bfloat16), env_steps
+(the trainer's first episode with no training period, `physics="mujoco_c"`: the env step with
+nothing due, host callbacks included; needs brax and MuJoCo). The first call's time (compile
+included) and XLA_FLAGS are reported too, so a flag sweep is one process per flag set.
 """
 from __future__ import annotations
 
@@ -43,6 +45,13 @@ def _sac_case(seeds: int):
     return fn, args, {"updates": SAC_UPDATES}
 
 
+def _rollout_case(model_dtype: str):
+    def build(seeds: int):
+        fn, args, flops = bench_agent.rollout_case(bench_agent.PRESETS["thesis"], seeds, model_dtype)
+        return fn, args, {"rollouts": 1, "gflop": flops / 1e9}
+    return build
+
+
 def _fit_case(name: str):
     def build(seeds: int):
         p = bench_models.PRESETS["thesis"]
@@ -64,6 +73,7 @@ def _env_steps_case(seeds: int):
 
 
 CASES = {"sac": _sac_case, "fit_sub": _fit_case("sub"), "fit_all": _fit_case("all"),
+         "rollout": _rollout_case("float32"), "rollout_bf16": _rollout_case("bfloat16"),
          "env_steps": _env_steps_case}
 
 
@@ -108,11 +118,13 @@ def kernel_summary(events: list, top: int) -> dict:
 
 
 def profile(fn, args, top: int, save: str | None = None) -> dict:
-    """Wall time of a warm call of jit(fn)(*args), untraced and traced, and the traced call's
-    kernel summary (Python calls untraced: host callbacks keep their cost); the trace is
-    copied to save."""
+    """Wall time of the first call of jit(fn)(*args) (compile included) and of a warm call,
+    untraced and traced, and the traced call's kernel summary (Python calls untraced: host
+    callbacks keep their cost); the trace is copied to save."""
     jitted = jax.jit(fn)
+    t0 = time.perf_counter()
     jax.block_until_ready(jitted(*args))
+    first = time.perf_counter() - t0
     t0 = time.perf_counter()
     jax.block_until_ready(jitted(*args))
     untraced = time.perf_counter() - t0
@@ -129,7 +141,7 @@ def profile(fn, args, top: int, save: str | None = None) -> dict:
         with gzip.open(path) as f:
             events = json.load(f)["traceEvents"]
     names = sorted({e["args"]["name"] for e in events if e.get("name") == "process_name"})
-    return {"wall_s": wall, "untraced_wall_s": untraced, "processes": names,
+    return {"wall_s": wall, "untraced_wall_s": untraced, "first_call_s": first, "processes": names,
             **kernel_summary(events, top)}
 
 
@@ -145,7 +157,8 @@ def main(argv=None) -> dict:
         if case not in CASES:
             ap.error(f"case {case!r}: choose from {', '.join(CASES)}")
     a.cases = a.cases or list(CASES)
-    out = {"device": jax.devices()[0].device_kind, "jax": jax.__version__}
+    out = {"device": jax.devices()[0].device_kind, "jax": jax.__version__,
+           "xla_flags": os.environ.get("XLA_FLAGS", "")}
     for case in a.cases:
         for seeds in (int(s) for s in a.seeds.split(",")):
             fn, args, units = CASES[case](seeds)

@@ -1,7 +1,11 @@
 """The benchmark harness's arithmetic: the trainer's cost split and projection, the profile's
-kernel summary (synthetic inputs with known answers; no device, no trainer run)."""
+kernel summary (synthetic inputs with known answers; no device, no trainer run), and the batched
+rollout case."""
+import jax
+import numpy as np
 import pytest
 
+from benchmarks import bench_agent
 from benchmarks import bench_trainer as bt
 from benchmarks.kernel_profile import kernel_summary
 
@@ -76,3 +80,18 @@ def test_kernel_summary_counts_device_kernels_and_their_union():
     assert s["class_us"] == {"gemm": 15.0, "loop": 10.0, "copy": 2.0}
     assert s["top"] == [{"name": "gemm_fusion_dot_1", "us": 15.0, "n": 2},
                         {"name": "loop_add_fusion", "us": 10.0, "n": 1}]
+
+
+def test_rollout_case_gives_each_seed_its_own_inputs():
+    """Seed i of the vmapped case is the unbatched rollout of seed i's ensemble, policy and buffer;
+    the seeds' inputs, and so their rollouts, differ."""
+    p = bench_agent.PRESETS["tiny"]
+    fn, args, flops = bench_agent.rollout_case(p, 2)
+    _, _, flops_1 = bench_agent.rollout_case(p, 1)
+    assert flops == 2 * flops_1
+    batched = jax.jit(fn)(*args)
+    one = jax.jit(bench_agent.rollout_case(p, 1)[0])
+    for i in range(2):
+        alone = one(*jax.tree.map(lambda x: x[i], args))
+        jax.tree.map(lambda b, a: np.testing.assert_allclose(b[i], a, rtol=1e-5, atol=1e-5), batched, alone)
+    assert not np.allclose(batched[0].next_obs[0], batched[0].next_obs[1])
