@@ -115,10 +115,15 @@ def datasets(p: dict) -> dict:
                     _rows(all_cur, p["all_rows"], p["capacity"]))}
 
 
+def ensemble_config(p: dict) -> EnsembleConfig:
+    """The ensemble of preset p."""
+    return EnsembleConfig(obs_dim=p["obs_dim"], act_dim=p["act_dim"], n_members=p["n_members"],
+                          hidden=p["hidden"])
+
+
 def run(preset: str = "thesis") -> dict:
     p = PRESETS[preset]
-    ens_cfg = EnsembleConfig(obs_dim=p["obs_dim"], act_dim=p["act_dim"],
-                             n_members=p["n_members"], hidden=p["hidden"])
+    ens_cfg = ensemble_config(p)
     base = FitConfig(batch_size=p["batch"], max_epochs=p["max_epochs"])
     init = jax.jit(ensemble_init, static_argnums=1)(jax.random.key(0), ens_cfg)
     out = {"device": jax.devices()[0].device_kind, "preset": preset}

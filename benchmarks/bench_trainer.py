@@ -9,9 +9,9 @@ budget not reach the window's end and the probes, the rest of phase A only steps
 (fast-forward, no training), unless the window is the whole run (`steps` = total_steps: the
 run is measured, `run_60k_measured`, or stops at the budget, `truncated`). Later seed counts
 save phase A: they start at `rollout_start` from the base's state (run 0) copied S times with
-fresh keys, and run phase B only. Then four probe
-episodes with traced schedule overrides (no recompile) and the CUSUM threshold at infinity (the
-detector runs, no switch: the split assumes one context) split the time: no training period
+fresh keys, and run phase B only. Then four probe episodes with traced schedule overrides (no
+recompile) and the CUSUM threshold at infinity (the detector runs, no switch: the split assumes
+one context) split the time: no training period
 (c_step per env step), fits only (c_work per fit epoch-row, fit_work below, at the episode's own
 epochs), fits and rollouts (c_roll per rollout, the fits at their own epochs taken off), and all
 the work (c_sac per SAC update is what it leaves; from phase B in results saved before this

@@ -31,7 +31,7 @@ import time
 import jax
 
 from benchmarks import bench_agent, bench_models, bench_trainer
-from gmbcd_jax.models.ensemble import EnsembleConfig, ensemble_init
+from gmbcd_jax.models.ensemble import ensemble_init
 from gmbcd_jax.envs.schedules import builtin
 from gmbcd_jax.models.training import FitConfig, make_fit
 from gmbcd_jax.trainer.runner import BatchRun
@@ -55,8 +55,7 @@ def _rollout_case(model_dtype: str):
 def _fit_case(name: str):
     def build(seeds: int):
         p = bench_models.PRESETS["thesis"]
-        ens = EnsembleConfig(obs_dim=p["obs_dim"], act_dim=p["act_dim"], n_members=p["n_members"],
-                             hidden=p["hidden"])
+        ens = bench_models.ensemble_config(p)
         cfg = FitConfig(batch_size=p["batch"], max_epochs=FIT_EPOCHS, patience=FIT_EPOCHS + 1)
         data, mask = bench_models.datasets(p)[name][1]
         fit = jax.vmap(make_fit(ens, cfg), in_axes=(0, None, None, None))

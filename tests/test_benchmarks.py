@@ -87,10 +87,10 @@ def test_rollout_case_gives_each_seed_its_own_inputs():
     the seeds' inputs, and so their rollouts, differ."""
     p = bench_agent.PRESETS["tiny"]
     fn, args, flops = bench_agent.rollout_case(p, 2)
-    _, _, flops_1 = bench_agent.rollout_case(p, 1)
+    fn_1, _, flops_1 = bench_agent.rollout_case(p, 1)
     assert flops == 2 * flops_1
     batched = jax.jit(fn)(*args)
-    one = jax.jit(bench_agent.rollout_case(p, 1)[0])
+    one = jax.jit(fn_1)
     for i in range(2):
         alone = one(*jax.tree.map(lambda x: x[i], args))
         jax.tree.map(lambda b, a: np.testing.assert_allclose(b[i], a, rtol=1e-5, atol=1e-5), batched, alone)
