@@ -11,7 +11,8 @@ floors`: the figures that the floor sum needs) unless `--components full`. A par
 recorded and the next one runs. The JSON is rewritten after every part (and trainer seed count)
 to --out and, when the variable OUT is set, to $OUT/latest.json; a later run with the same
 preset and device merges its parts into the same file (--fresh starts anew), so the parts can
-be spread over several calls.
+be spread over several calls. `--set SECTION.FIELD=VALUE` (repeatable) overrides the trainer's
+config, checked before any part runs.
 """
 from __future__ import annotations
 
@@ -141,10 +142,11 @@ def _run_part(name: str, args, budget: float, total: Deadline, res: dict, out_pa
             res["parts"]["trainer"] = bench_trainer.merge(old, new)
             write(res, out_path)
         algorithm = args.algos.split(",")[0] if args.algos else None
-        env = env_overrides(args, res)
+        overrides = set_overrides(args.set)
+        overrides["env"] = {**overrides.get("env", {}), **env_overrides(args, res)}
         new = bench_trainer.run(args.preset, seeds=args.seeds, steps=args.steps, budget_s=budget,
                                 algorithm=algorithm, on_seed=on_seed,
-                                overrides={"env": env} if env else None)
+                                overrides={k: v for k, v in overrides.items() if v} or None)
         return bench_trainer.merge(old, new)
     if name == "env":
         return bench_env.run(args.preset, budget_s=budget,
@@ -179,6 +181,22 @@ def env_overrides(args, res: dict) -> dict:
         value = fastest(res, kind) if value == "auto" else value
         if value:
             out[key] = value
+    return out
+
+
+def set_overrides(items) -> dict:
+    """--set SECTION.FIELD=VALUE items as a config overrides dict (VALUE read as JSON, else text)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        section, dot, field = key.partition(".")
+        if not (sep and dot and section and field):
+            raise SystemExit(f"--set {item!r}: expected SECTION.FIELD=VALUE, e.g. m2ac.model_dtype=bfloat16")
+        try:
+            value = json.loads(value)
+        except json.JSONDecodeError:
+            pass
+        out.setdefault(section, {})[field] = value
     return out
 
 
@@ -240,6 +258,8 @@ def main(argv=None) -> dict:
                     help="the trainer's and the project sac's env.physics (auto: the env part's fastest)")
     ap.add_argument("--env-loops", default=None,
                     help="comma list of the solver_loops modes the env part measures (default: all)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                    help="a trainer config override, e.g. m2ac.model_dtype=bfloat16 (repeatable)")
     ap.add_argument("--budget", default="", help="per-part seconds, e.g. trainer=400,env=200")
     ap.add_argument("--total-budget", type=float, default=None,
                     help="seconds for the whole command (thesis: 540, tiny: none); 0 = none")
@@ -259,6 +279,9 @@ def main(argv=None) -> dict:
         budgets[k.strip()] = float(v)
     total_s = TOTAL_S[args.preset] if args.total_budget is None else (args.total_budget or None)
     total = Deadline(total_s)
+    if "trainer" in only and "trainer" not in skip:  # bad --set input fails before any part runs
+        bench_trainer.config(args.preset, args.algos.split(",")[0] if args.algos else None,
+                             set_overrides(args.set))
 
     device = jax.devices()[0].device_kind
     res = {} if args.fresh else _load(args.out, args.preset, device)

@@ -1,6 +1,6 @@
 """The benchmark harness's arithmetic: the trainer's cost split and projection, the profile's
-kernel summary (synthetic inputs with known answers; no device, no trainer run), and the batched
-rollout case."""
+kernel summary (synthetic inputs with known answers; no device, no trainer run), --set
+overrides, and the batched rollout case."""
 import jax
 import numpy as np
 import pytest
@@ -8,6 +8,7 @@ import pytest
 from benchmarks import bench_agent
 from benchmarks import bench_trainer as bt
 from benchmarks.kernel_profile import kernel_summary
+from benchmarks.run import set_overrides
 
 C_STEP, C_WORK, C_ROLL, C_SAC = 1.1e-3, 3e-8, 0.04, 1.4e-4  # the costs the records are built from
 E_SUB, E_ALL = 12.0, 9.0                                     # epochs per fit
@@ -95,3 +96,10 @@ def test_rollout_case_gives_each_seed_its_own_inputs():
         alone = one(*jax.tree.map(lambda x: x[i], args))
         jax.tree.map(lambda b, a: np.testing.assert_allclose(b[i], a, rtol=1e-5, atol=1e-5), batched, alone)
     assert not np.allclose(batched[0].next_obs[0], batched[0].next_obs[1])
+
+
+def test_set_overrides_reads_json_values_and_rejects_bad_items():
+    assert set_overrides(["m2ac.model_dtype=bfloat16", "m2ac.horizon=5", "env.host_threads=2"]) \
+        == {"m2ac": {"model_dtype": "bfloat16", "horizon": 5}, "env": {"host_threads": 2}}
+    with pytest.raises(SystemExit, match="SECTION.FIELD=VALUE"):
+        set_overrides(["m2ac"])
