@@ -141,11 +141,10 @@ def _run_part(name: str, args, budget: float, total: Deadline, res: dict, out_pa
         def on_seed(new):
             res["parts"]["trainer"] = bench_trainer.merge(old, new)
             write(res, out_path)
-        algorithm = args.algos.split(",")[0] if args.algos else None
         overrides = set_overrides(args.set)
         overrides["env"] = {**overrides.get("env", {}), **env_overrides(args, res)}
         new = bench_trainer.run(args.preset, seeds=args.seeds, steps=args.steps, budget_s=budget,
-                                algorithm=algorithm, on_seed=on_seed,
+                                algorithm=trainer_algorithm(args), on_seed=on_seed,
                                 overrides={k: v for k, v in overrides.items() if v} or None)
         return bench_trainer.merge(old, new)
     if name == "env":
@@ -182,6 +181,11 @@ def env_overrides(args, res: dict) -> dict:
         if value:
             out[key] = value
     return out
+
+
+def trainer_algorithm(args) -> str | None:
+    """The trainer part's algorithm: the first of --algos (None: the preset's)."""
+    return args.algos.split(",")[0] if args.algos else None
 
 
 def set_overrides(items) -> dict:
@@ -280,8 +284,7 @@ def main(argv=None) -> dict:
     total_s = TOTAL_S[args.preset] if args.total_budget is None else (args.total_budget or None)
     total = Deadline(total_s)
     if "trainer" in only and "trainer" not in skip:  # bad --set input fails before any part runs
-        bench_trainer.config(args.preset, args.algos.split(",")[0] if args.algos else None,
-                             set_overrides(args.set))
+        bench_trainer.config(args.preset, trainer_algorithm(args), set_overrides(args.set))
 
     device = jax.devices()[0].device_kind
     res = {} if args.fresh else _load(args.out, args.preset, device)
