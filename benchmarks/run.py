@@ -141,8 +141,8 @@ def _run_part(name: str, args, budget: float, total: Deadline, res: dict, out_pa
         def on_seed(new):
             res["parts"]["trainer"] = bench_trainer.merge(old, new)
             write(res, out_path)
-        overrides = set_overrides(args.set)
-        overrides["env"] = {**overrides.get("env", {}), **env_overrides(args, res)}
+        overrides = {**args.overrides,
+                     "env": {**args.overrides.get("env", {}), **env_overrides(args, res)}}
         new = bench_trainer.run(args.preset, seeds=args.seeds, steps=args.steps, budget_s=budget,
                                 algorithm=trainer_algorithm(args), on_seed=on_seed,
                                 overrides={k: v for k, v in overrides.items() if v} or None)
@@ -283,8 +283,9 @@ def main(argv=None) -> dict:
         budgets[k.strip()] = float(v)
     total_s = TOTAL_S[args.preset] if args.total_budget is None else (args.total_budget or None)
     total = Deadline(total_s)
+    args.overrides = set_overrides(args.set)
     if "trainer" in only and "trainer" not in skip:  # bad --set input fails before any part runs
-        bench_trainer.config(args.preset, trainer_algorithm(args), set_overrides(args.set))
+        bench_trainer.config(args.preset, trainer_algorithm(args), args.overrides)
 
     device = jax.devices()[0].device_kind
     res = {} if args.fresh else _load(args.out, args.preset, device)
