@@ -284,6 +284,10 @@ def main(argv=None) -> dict:
     total_s = TOTAL_S[args.preset] if args.total_budget is None else (args.total_budget or None)
     total = Deadline(total_s)
     args.overrides = set_overrides(args.set)
+    for key, _ in bench_env.ENV_OPTIONS.values():  # --physics and --set env.physics must agree
+        flag, given = getattr(args, key), args.overrides.get("env", {}).get(key)
+        if flag and given is not None and given != flag:
+            ap.error(f"--{key.replace('_', '-')} {flag} and --set env.{key}={given} disagree; give one")
     if "trainer" in only and "trainer" not in skip:  # bad --set input fails before any part runs
         bench_trainer.config(args.preset, trainer_algorithm(args), args.overrides)
 

@@ -8,7 +8,7 @@ import pytest
 from benchmarks import bench_agent
 from benchmarks import bench_trainer as bt
 from benchmarks.kernel_profile import kernel_summary
-from benchmarks.run import set_overrides
+from benchmarks.run import main, set_overrides
 
 C_STEP, C_WORK, C_ROLL, C_SAC = 1.1e-3, 3e-8, 0.04, 1.4e-4  # the costs the records are built from
 E_SUB, E_ALL = 12.0, 9.0                                     # epochs per fit
@@ -103,3 +103,9 @@ def test_set_overrides_reads_json_values_and_rejects_bad_items():
         == {"m2ac": {"model_dtype": "bfloat16", "horizon": 5}, "env": {"host_threads": 2}}
     with pytest.raises(SystemExit, match="SECTION.FIELD=VALUE"):
         set_overrides(["m2ac"])
+
+
+def test_physics_flag_and_set_env_physics_must_agree(capsys):
+    with pytest.raises(SystemExit):
+        main(["--preset", "tiny", "--only", "trainer", "--physics", "mjx", "--set", "env.physics=mujoco_c"])
+    assert "--physics mjx and --set env.physics=mujoco_c disagree" in capsys.readouterr().err
