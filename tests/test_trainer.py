@@ -11,6 +11,9 @@ from gmbcd_jax.trainer.train import schedule_value
 
 EP = 100  # tiny preset episode length
 # v_target jumps 1.5 -> 6.0 (a reward change far beyond the models' noise), then comes back.
+# h = 200, not the thesis' 100: between changes these small models let max W reach 133 (seeds
+# 0-7; with h = 100, seed 0 on one CPU opened a spurious context 67 steps after the recall),
+# while the change and the recall drive W past 200 within 15 steps.
 RECUR = [{"duration": 1500}, {"duration": 1000, "target_velocity": 6.0},
          {"duration": 1000, "target_velocity": 1.5}]
 DETECT = {"total_steps": 3500, "chunk_episodes": 5,
@@ -18,7 +21,7 @@ DETECT = {"total_steps": 3500, "chunk_episodes": 5,
           "m2ac": {"n_starts": 256},
           "sac": {"hidden": [64, 64], "batch_size": 64, "init_alpha": 0.1},
           "schedule": {"eta_values": [2.0]},
-          "cusum": {"min_steps": 700, "k_max": 3}}
+          "cusum": {"min_steps": 700, "k_max": 3, "h": 200.0}}
 
 
 def _rows(path):
