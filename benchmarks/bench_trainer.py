@@ -32,7 +32,9 @@ time up to m (rollout_start, or where the fast-forward began; 0 for the later se
 cost(m, rollout_start) x calibration, the calibration being the measured part over its
 cost(0, m) (the base's, for the later seed counts). `run_60k_flat_s` (no probes needed) takes
 phase A per step as measured (scaled by the phase-B ratio for later seed counts) and phase B's
-time per step to T.
+time per step to T. `run_60k_basis` says which of the three a seed count's figure is: the
+projection's cost model knows no switch, so it under-states a run whose window ends before the
+detector's first switch (drift_leg's false alarms and the batch's union of training periods).
 """
 from __future__ import annotations
 
@@ -68,15 +70,16 @@ def config(preset: str, algorithm: str | None = None, overrides: dict | None = N
 
 
 def schedule_periods(cfg: Config, start: int, end: int) -> list[tuple[int, int, float, int, bool]]:
-    """The training periods of one context (no switch) whose context step n is in (start, end]:
-    (n, F, eta, SAC updates, rollouts) each, as the trainer schedules them."""
+    """The training periods of one context live from the run's start (no switch: its step n is
+    the run's step t) with n in (start, end]: (n, F, eta, SAC updates, rollouts) each, as the
+    trainer schedules them."""
     s = cfg.schedule
     f = lambda n: s.f_values[sum(n >= b for b in s.f_bounds)]
     eta = lambda n: s.eta_values[sum(n >= b for b in s.eta_bounds)]
     out, since = [], 0
     for n in range(1, end + 1):
         since += 1
-        if since >= f(n):
+        if (n % f(n) == 0) if s.clock == "global" else (since >= f(n)):
             if n > start:
                 out.append((n, f(n), eta(n), int(np.round(np.float32(eta(n)) * np.float32(f(n)))),
                             cfg.uses_models and n >= s.rollout_start))
@@ -212,6 +215,7 @@ def measure(cfg: Config, n_seeds: int, steps: int, probes: bool, deadline: Deadl
     if base is None and t_now >= total and ff_from is None:
         out["run_60k_s"] = out["compile_s"] + out["init_s"] + out["window_s"]
         out["run_60k_measured"] = True
+        out["run_60k_basis"] = "measured"
     elif b:  # phase A extrapolated per step (the base's, scaled by phase B's ratio for others)
         a = out["phase_a"]
         if base is None:
@@ -223,6 +227,8 @@ def measure(cfg: Config, n_seeds: int, steps: int, probes: bool, deadline: Deadl
             out["phase_a_flat_s"] = a_s
             out["run_60k_flat_s"] = (out["compile_s"] + out["init_s"] + a_s + b["s"]
                                      + (total - t_now) * b["s"] / b["steps"])
+            out["run_60k_basis"] = (f"flat: measured to step {t_now}, then phase B's time per step "
+                                    f"({b['switches']:.2g} switches per run in it)")
     if probes and b and t_now < total:
         _probes(cfg, out, chunk, state, batch.params, deadline,
                 None if base is None else base["figures"].get("calibration"), log)
@@ -298,6 +304,8 @@ def project(cfg, out, recs: dict, calibration, log=print) -> None:
     rest = cost(window, cfg.total_steps)
     out["projection_rest_s"] = rest
     out["run_60k_s"] = out["compile_s"] + out["init_s"] + a_s + b["s"] + sum(rest.values())
+    out["run_60k_basis"] = (f"projected: measured to step {window} ({b['switches']:.2g} switches per "
+                            "run), then one context without switches")
     log(f"[bench_trainer] seeds={out['seeds']}: c_step {1e3 * c_step:.2f} ms, fit {c_fit:.2f}s, "
         f"rollout {c_roll:.2f}s, sac {1e3 * c_sac:.3f} ms/update, calibration "
         f"{out['calibration']:.2f} -> run {out['run_60k_s']:.0f}s")

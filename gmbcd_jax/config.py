@@ -27,16 +27,22 @@ from gmbcd_jax.rollouts.m2ac import M2ACConfig
 from gmbcd_jax.validation import ConfigError, check_choice, check_keys, check_number
 
 ALGORITHMS = ("game_mbcd", "mbcd", "pal", "sac")
+CLOCKS = ("global", "context")
 PRESETS = ("thesis", "quick", "tiny")
 
 
 @dataclasses.dataclass(frozen=True)
 class ScheduleConfig:
-    """When the players move, over the live context's own step counter (public-code defaults).
+    """When the players move (public-code schedule values).
 
     Every F steps: the model player's best response, M2AC rollouts (once the context has
     `rollout_start` samples; SAC trains on real data before) and eta * F SAC steps.
-    F = f_values[i] while steps < f_bounds[i] (the last value after); likewise eta.
+    F = f_values[i] while the live context's own step counter is below f_bounds[i] (the last
+    value after); likewise eta.
+    clock: "global" trains when the run's step count t is a multiple of F (thesis Algorithms
+      2-4, `t mod F = 0`), so runs whose live contexts share an F train at the same steps and a
+      batch of seeds stays in step after context switches; "context" trains once the live
+      context has collected F samples since its last training.
     """
     f_bounds: Sequence[int] = (250, 5000, 20000, 40000, 60000)
     f_values: Sequence[int] = (10, 100, 175, 250, 500, 2000)
@@ -46,6 +52,7 @@ class ScheduleConfig:
     d_sub_size: int = 4096      # M
     sim_capacity: int = 100_000  # |D_sim|
     real_ratio: float = 0.0      # share of real data in SAC batches once rollouts run
+    clock: str = "global"
 
     def validate(self, where: str = "schedule.") -> None:
         for name, bounds, values in (("f", self.f_bounds, self.f_values),
@@ -65,6 +72,7 @@ class ScheduleConfig:
         check_number(f"{where}d_sub_size", self.d_sub_size, lo=2, integer=True)
         check_number(f"{where}sim_capacity", self.sim_capacity, lo=1, integer=True)
         check_number(f"{where}real_ratio", self.real_ratio, lo=0, hi=1)
+        check_choice(f"{where}clock", self.clock, CLOCKS)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -59,12 +59,24 @@ def test_projection_recovers_the_costs_and_sums_the_schedule(cfg):
     rest += (cfg.total_steps - 6000) * C_STEP
     expected = 50.0 + 10.0 + 30.0 + out["phase_b"]["s"] + rest
     assert out["run_60k_s"] == pytest.approx(expected, rel=1e-6)
+    assert out["run_60k_basis"] == ("projected: measured to step 6000 (0 switches per run), "
+                                    "then one context without switches")
     # without the probe (results saved before it existed) the switch's 5 s land in c_sac
     old, recs = _result(cfg, phase_b_extra_s=5.0)
     del recs["all"]
     bt.project(cfg, old, recs, calibration=None, log=lambda *a: None)
     b = old["phase_b"]
     assert old["probes"]["c_sac_update_ms"] == pytest.approx(1e3 * (C_SAC + 5.0 / b["sac_updates"]), rel=1e-6)
+
+
+def test_schedule_periods_follow_the_clock():
+    """One context from step 0: the global clock's periods fall on multiples of F (F = 175 from
+    step 5000: 5075, 5250), the context clock's F samples after the last one (F = 100 up to
+    4940, then 5115, 5290)."""
+    glob = bt.schedule_periods(bt.config("thesis"), 4900, 5300)
+    ctx = bt.schedule_periods(bt.config("thesis", overrides={"schedule": {"clock": "context"}}), 4900, 5300)
+    assert [p[:2] for p in glob] == [(5075, 175), (5250, 175)]
+    assert [p[:2] for p in ctx] == [(4940, 100), (5115, 175), (5290, 175)]
 
 
 def test_kernel_summary_counts_device_kernels_and_their_union():

@@ -62,21 +62,15 @@ def test_metrics_are_finite_and_work_follows_the_schedule(recur_run):
                 assert np.isfinite(float(v)), (k, v)
         assert r["nonfinite"] == "0"
     tot = jax.device_get(res.state.totals)
-    # F = 100 over each context's own counter: a fit every 100 samples of the live context
+    # F = 100 on the global clock: a fit at every 100th step, switches or not
     steps = np.asarray(res.state.lib.slots.steps)          # [runs, K_max]
     f = cfg.schedule.f_values[0]
-    n_drop = cfg.cusum.n_drop
     for r in range(2):
         fits = tot["fits"][r]
-        n_sw = int(res.state.lib.n_switches[r])
-        # every context trains once per F samples collected while live; a switch can leave at most
-        # one partial period per visit and the n_drop dropped samples are not re-counted
-        upper = cfg.total_steps // f
-        assert upper - n_sw - 1 <= fits <= upper, (fits, upper, n_sw)
+        assert int(res.state.lib.n_switches[r]) >= 2 and fits == cfg.total_steps // f
         assert tot["sac_updates"][r] == fits * round(cfg.schedule.eta_values[0] * f)
         assert sum(int(x["n_fits"]) for x in rows if x["seed"] == str(r)) == fits
         assert steps[r].sum() <= cfg.total_steps
-    del n_drop
 
 
 def test_learning_signal(tmp_path):
@@ -93,6 +87,38 @@ def test_learning_signal(tmp_path):
     assert last > first + 10, (first, last)
 
 
+SWITCHY = {"total_steps": 1000, "max_events": 1000, "schedule": {"f_values": [30]},
+           "cusum": {"h": 1.0, "min_steps": 10, "disagreement_gate": 1e6, "n_drop": 0}}
+
+
+def _reference_fits(clock: str, events, total: int, f: int, k_max: int) -> np.ndarray:
+    """Fits per step from the switch log, by the clock's rule (numpy, one run)."""
+    n = int(events.n)
+    moves = {int(s): int(z) for s, z, full in zip(events.step[:n], events.target[:n], events.full[:n])
+             if not full}
+    z, since, fits = 0, np.zeros(k_max, int), np.zeros(total, int)
+    for t in range(total):  # a slot is fresh (since 0) until first live: "stay" never recycles
+        z = moves.get(t, z)
+        since[z] += 1
+        if (t + 1) % f == 0 if clock == "global" else since[z] >= f:
+            fits[t], since[z] = 1, 0
+    return fits
+
+
+@pytest.mark.parametrize("clock", ["global", "context"])
+def test_training_periods_follow_the_clock_across_switches(clock, tmp_path):
+    """Under either clock the fits land where a numpy replay of the run's switch log puts them."""
+    cfg = make_config("game_mbcd", "tiny", {**SWITCHY, "schedule": {**SWITCHY["schedule"], "clock": clock}})
+    res = runner.run(cfg, schedules.builtin("abrupt_vel", 1000), [0], str(tmp_path), progress=False)
+    events = jax.tree.map(lambda x: np.asarray(x)[0], res.state.events)
+    assert int(res.state.lib.n_switches[0]) >= 3 and int(events.n) < cfg.max_events
+    fits = _reference_fits(clock, events, cfg.total_steps, 30, cfg.k_max)
+    per_episode = [int(r["n_fits"]) for r in _rows(tmp_path / "episodes.csv")]
+    assert per_episode == list(fits.reshape(-1, EP).sum(1))
+    if clock == "global":
+        assert fits.sum() == cfg.total_steps // 30
+
+
 def test_schedule_value():
     b, v = jnp.array([250, 5000]), jnp.array([10, 100, 175])
     assert [int(schedule_value(b, v, n)) for n in (0, 249, 250, 4999, 5000, 10**6)] == [10, 10, 100, 100, 175, 175]
@@ -107,12 +133,9 @@ def test_baselines_run_end_to_end(algo, tmp_path):
     assert len(rows) == 5 and all(r["nonfinite"] == "0" for r in rows)
     assert all(np.isfinite(float(r["return"])) for r in rows)
     tot = jax.device_get(res.state.totals)
-    n_switches = int(res.state.lib.n_switches[0])
-    if algo == "mbcd":  # a switch restarts the new context's F counter
-        assert 5 - n_switches - 1 <= tot["fits"][0] <= 5
-    else:
-        assert tot["fits"][0] == (0 if algo == "sac" else 5) and n_switches == 0
-        assert int(res.state.lib.n_contexts[0]) == 1
+    assert tot["fits"][0] == (0 if algo == "sac" else 5)  # the global clock: every 100th step
+    if algo != "mbcd":
+        assert int(res.state.lib.n_switches[0]) == 0 and int(res.state.lib.n_contexts[0]) == 1
 
 
 def test_vmapped_seeds_equal_separate_runs_and_resume_is_exact(tmp_path):

@@ -3,8 +3,9 @@
 `make_train(cfg)` returns a `Trainer` of pure functions: `init(key, scenario)`,
 `run_chunk(state, params, n_episodes)` and `train(key, scenario)`, one `jax.jit` away from
 running. Every real step: act with the live context's policy, step the MJX env, update CUSUM
-(maybe switching context) and append the transition to D_z. Every F steps of the live context:
-the model player's best response, M2AC rollouts into D_sim, and eta * F SAC steps.
+(maybe switching context) and append the transition to D_z. Every F steps (`schedule.clock`:
+t mod F = 0, or F samples of the live context since its last training; F by the live context's
+own step counter): the model player's best response, M2AC rollouts into D_sim, and eta * F SAC steps.
 
 Batched runs: with `batch_axis` set, the trainer is meant to run under
 `jax.vmap(..., axis_name=batch_axis)` (see `vmap_runs`). The decision to do the expensive
@@ -286,8 +287,8 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
             record = jax.tree.map(lambda d, x: d.at[at].set(x, mode="drop"), record, tr)
         rs = rs.replace(key=key, t=rs.t + 1, env_state=env_state, lib=lib, sim=sim,
                         record=record, events=events, acc=acc)
-        slot_steps, since = lib.slots.steps[lib.z], lib.slots.since_train[lib.z]
-        due = since >= schedule_value(p.f_bounds, p.f_values, slot_steps)
+        f = schedule_value(p.f_bounds, p.f_values, lib.slots.steps[lib.z])
+        due = rs.t % f == 0 if sched.clock == "global" else lib.slots.since_train[lib.z] >= f
         return jax.lax.cond(any_run(due), lambda r: _select(due, train_period(r, p, due), r),
                             lambda r: r, rs)
 
