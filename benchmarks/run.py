@@ -95,6 +95,8 @@ def summarize(res: dict) -> dict:
            "run_60k_no_compile_s": {k: v.get("run_60k_s", v.get("run_60k_flat_s")) - v["compile_s"] - v["init_s"]
                                     for k, v in (tr.get("by_seeds") or {}).items()
                                     if "run_60k_s" in v or "run_60k_flat_s" in v},
+           "run_60k_basis": {k: v["run_60k_basis"] for k, v in (tr.get("by_seeds") or {}).items()
+                             if "run_60k_basis" in v},
            "steps_per_s": tr.get("steps_per_s"), "peak_gpu_mib": tr.get("peak_mib")}
     out.update(bench_trainer.floor_sum_60k(parts, res["preset"]))
     peer = dict(peer)
@@ -222,7 +224,8 @@ def table(res: dict) -> str:
               for key, _ in bench_env.ENV_OPTIONS.values()),
             ("trainer compile s by seeds", by(res.get("compile_s"))),
             ("trainer steps/s phase A/B", by(sps, "{}")),
-            ("run 60K s by seeds (projected)", by(res.get("run_60k_s"), "{:.0f}")),
+            ("run 60K s by seeds", by(res.get("run_60k_s"), "{:.0f}")),
+            *((f"run 60K s, {k} seeds, basis", v) for k, v in (res.get("run_60k_basis") or {}).items()),
             ("peak GPU MiB by seeds", by(res.get("peak_gpu_mib"), "{:.0f}")),
             ("floor sum 60K s", f(res.get("floor_sum_60k_s"), "{:.0f}")),
             ("SB3 SAC s/1000 steps", f(peer.get("sb3_s_per_1000_steps"))),
