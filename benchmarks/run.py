@@ -114,8 +114,13 @@ def _targets(s: dict) -> dict:
     floor = s.get("floor_sum_60k_s")
     check = lambda v, lim: None if v is None else {"value": v, "limit": lim, "met": v <= lim}
     no_compile = s.get("run_60k_no_compile_s", {}).get("1")
-    return {"game_mbcd_1_seed_60k_s": check(run.get("1"), TARGETS["run_60k_s_1"]),
-            "game_mbcd_8_seeds_60k_s": check(run.get("8"), TARGETS["run_60k_s_8"]),
+    basis = s.get("run_60k_basis") or {}
+
+    def run_check(n, lim):  # with the figure's kind (measured, projected or flat) where recorded
+        c = check(run.get(n), lim)
+        return dict(c, basis=basis[n].split(":")[0]) if c and n in basis else c
+    return {"game_mbcd_1_seed_60k_s": run_check("1", TARGETS["run_60k_s_1"]),
+            "game_mbcd_8_seeds_60k_s": run_check("8", TARGETS["run_60k_s_8"]),
             "compile_s_1_seed": check(comp.get("1"), TARGETS["compile_s"]),
             # the run without its compiles (chunk and init) against the floor sum (one seed)
             "trainer_over_floor_sum": check(no_compile / floor if no_compile and floor else None,
@@ -242,7 +247,8 @@ def table(res: dict) -> str:
         rows.append((f"host physics call us, {k} rows, by threads", "  ".join(f"{t}: {us:.0f}" for t, us in v.items())))
     for k, v in (res.get("targets") or {}).items():
         rows.append((f"target {k}", "not measured" if v is None else
-                     f"{v['value']:.1f} vs {v['limit']} -> {'met' if v['met'] else 'MISSED'}"))
+                     f"{v['value']:.1f} vs {v['limit']} -> {'met' if v['met'] else 'MISSED'}"
+                     + (f" ({v['basis']})" if "basis" in v else "")))
     for k, v in res.get("part_status", {}).items():
         rows.append((f"part {k}", v))
     w = max(len(r[0]) for r in rows)

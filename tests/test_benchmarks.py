@@ -8,7 +8,7 @@ import pytest
 from benchmarks import bench_agent
 from benchmarks import bench_trainer as bt
 from benchmarks.kernel_profile import kernel_summary
-from benchmarks.run import main, set_overrides
+from benchmarks.run import _targets, main, set_overrides
 
 C_STEP, C_WORK, C_ROLL, C_SAC = 1.1e-3, 3e-8, 0.04, 1.4e-4  # the costs the records are built from
 E_SUB, E_ALL = 12.0, 9.0                                     # epochs per fit
@@ -77,6 +77,13 @@ def test_schedule_periods_follow_the_clock():
     ctx = bt.schedule_periods(bt.config("thesis", overrides={"schedule": {"clock": "context"}}), 4900, 5300)
     assert [p[:2] for p in glob] == [(5075, 175), (5250, 175)]
     assert [p[:2] for p in ctx] == [(4940, 100), (5115, 175), (5290, 175)]
+
+
+def test_targets_name_the_kind_of_each_60k_figure():
+    t = _targets({"run_60k_s": {"1": 230.0, "8": 922.0}, "compile_s": {},
+                  "run_60k_basis": {"8": "flat: measured to step 21000, then phase B's time per step"}})
+    assert t["game_mbcd_8_seeds_60k_s"] == {"value": 922.0, "limit": 480, "met": False, "basis": "flat"}
+    assert t["game_mbcd_1_seed_60k_s"] == {"value": 230.0, "limit": 300, "met": True}  # none recorded
 
 
 def test_kernel_summary_counts_device_kernels_and_their_union():
