@@ -237,6 +237,11 @@ def table(res: dict) -> str:
             ("project sac s/1000 steps", f(peer.get("sac_s_per_1000_steps"))),
             ("game_mbcd s/1000 steps (B, 1 seed)", f(peer.get("game_mbcd_s_per_1000_steps")))]
     for k, v in ((res["parts"].get("trainer") or {}).get("by_seeds") or {}).items():
+        lib = v.get("library_per_run") if isinstance(v, dict) else None
+        if lib:
+            rows.append((f"trainer {k} seeds: switches per run in the window",
+                         f"{lib['n_switches']:.1f} ({lib['n_new']:.1f} new, {lib['n_recalls']:.1f} recalls, "
+                         f"{lib['n_full_events']:.1f} full-library refusals)"))
         pr = v.get("probes") if isinstance(v, dict) else None
         if isinstance(pr, dict):
             rows.append((f"trainer {k} seeds: step ms / fit s / rollout s / SAC ms",
