@@ -1,5 +1,6 @@
 """Full-trainer throughput on drift_leg: compile, env steps/s per schedule phase, the work done,
-the window's detections (new contexts, recalls), peak memory, the projected wall time of a whole run, and the sum of component floors.
+the window's detections (new contexts, recalls), peak memory, the projected wall time of a whole
+run, and the sum of component floors.
 
 Each seed count S runs as one vmapped batch through one jitted chunk of one episode, lowered and
 compiled ahead (lower_s, compile_only_s). The first seed count (the base) runs `steps` env
