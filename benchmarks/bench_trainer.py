@@ -212,9 +212,9 @@ def measure(cfg: Config, n_seeds: int, steps: int, probes: bool, deadline: Deadl
     out["phase_a"], out["phase_b"] = phases(cfg, eps, t_now)
     out["phase_a_measured_to"] = ff_from if ff_from is not None else (min(t_now, rs) if base is None else 0)
     out["totals_per_run"] = {k: float(np.asarray(v).mean()) for k, v in jax.device_get(state.totals).items()}
-    lib = jax.device_get(state.lib)  # the window's detections (the probes never switch)
-    out["library_per_run"] = {k: float(np.asarray(getattr(lib, k)).mean())
-                              for k in ("n_contexts", "n_switches", "n_new", "n_recalls", "n_full_events")}
+    counts = jax.device_get({k: getattr(state.lib, k)  # the window's detections (probes never switch)
+                             for k in ("n_contexts", "n_switches", "n_new", "n_recalls", "n_full_events")})
+    out["library_per_run"] = {k: float(np.asarray(v).mean()) for k, v in counts.items()}
     total, b = cfg.total_steps, out["phase_b"]
     if base is None and t_now >= total and ff_from is None:
         out["run_60k_s"] = out["compile_s"] + out["init_s"] + out["window_s"]
