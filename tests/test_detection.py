@@ -140,7 +140,8 @@ switch = jax.jit(switch_context)
 def test_config_validation():
     CusumConfig().validate()
     for field, value in [("h", 0.0), ("delta", -1.0), ("new_mode", "sigma"), ("min_steps", 1.5),
-                         ("disagreement_gate", 0.0), ("n_drop", -1), ("full_library", "lru"),
+                         ("disagreement_gate", 0.0), ("density_floor", -1e-8), ("n_drop", -1),
+                         ("full_library", "lru"),
                          ("k_max", 1)]:
         with pytest.raises(ConfigError) as err:
             CusumConfig(**{field: value}).validate("cusum.")
@@ -153,8 +154,16 @@ def _np_logn(y, mu, var):
     return -0.5 * np.sum((y - mu) ** 2 / var + np.log(var) + np.log(2 * np.pi))
 
 
+def _np_floored(log_p, floor=1e-8):
+    """The public code's log(p + 1e-8)."""
+    return np.log(np.exp(log_p) + floor)
+
+
 @pytest.mark.parametrize("new_mode", ["std", "var"])
 def test_context_log_likelihoods_match_numpy(new_mode):
+    """The public MBCD code's statistic: combined Gaussian with 1e-6 added to its variance, the
+    "new" Gaussian centred delta * scale from Y, both as log(p + 1e-8); the gate's disagreement is
+    the norm of the member means' standard deviations."""
     k_max, z, delta = 3, 1, 2.0
     ens = [random_ensemble(10 + k) for k in range(k_max)]
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *ens)
@@ -170,12 +179,13 @@ def test_context_log_likelihoods_match_numpy(new_mode):
         y = np.concatenate([nxt - obs, [rew]])
         for k in range(k_max):
             mu, var, means = np_combined(ens[k], obs, act)
-            np.testing.assert_allclose(lk[i, k], _np_logn(y, mu, var), rtol=1e-4, atol=1e-4)
+            var = var + 1e-6
+            np.testing.assert_allclose(lk[i, k], _np_floored(_np_logn(y, mu, var)), rtol=1e-4, atol=1e-4)
             if k == z:
                 scale = np.sqrt(var) if new_mode == "std" else var
-                ref_new = _np_logn(y, mu + delta * scale * np.sign(y - mu), var)
+                ref_new = _np_floored(_np_logn(y, y + delta * scale, var))
                 np.testing.assert_allclose(ln[i], ref_new, rtol=1e-4, atol=1e-4)
-                np.testing.assert_allclose(dis[i], means.var(0).mean(), rtol=1e-4, atol=1e-7)
+                np.testing.assert_allclose(dis[i], np.linalg.norm(means.std(0)), rtol=1e-4, atol=1e-7)
 
 
 # ---------------------------------------------------------------- cusum_update on controlled streams
@@ -206,7 +216,7 @@ def _alarms(new, ys, means, hs, params):
     def body(carry, y):
         W, n_known, n_new, first, t = carry
         lk = gaussian_log_prob(y, means, 1.0)
-        ln = new_hypothesis_log_prob(y, means[0], 1.0, params.delta, params.new_mode) if new else -jnp.inf
+        ln = new_hypothesis_log_prob(y, 1.0, params.delta, params.new_mode) if new else -jnp.inf
         W, sw, tgt = jax.vmap(lambda W, h: cusum_update(W, lk, ln, active, 0, True,
                                                         params.replace(h=h)))(W, hs)
         first = jnp.where((first == 0) & sw, t + 1, first)
@@ -275,8 +285,10 @@ def test_new_context_then_recall_known_bit_for_bit():
     # context 1's CUSUM model gets trained (here: replaced by B); then the stream returns to A
     lib2 = set_live_slot(lib1, live_slot(lib1).replace(cusum_model=m["B"], steps=jnp.int32(100)))
     saved = jax.device_get(slot_of(lib2, 0))
-    lib3, e = step(lib2, first(stream_from(m["A"], 8, 1)), m["fresh"], 50,
-                   params)
+    back = stream_from(m["A"], 8, 2)  # the floor bounds a step's evidence: two steps cross h = 20
+    lib3, e = step(lib2, first(back), m["fresh"], 50, params)
+    assert not e.switched
+    lib3, e = step(lib3, jax.tree.map(lambda x: x[1], back), m["fresh"], 51, params)
     assert e.switched and not e.was_new and e.target == 0
     assert lib3.z == 0 and lib3.n_recalls == 1 and lib3.n_new == 1 and lib3.n_contexts == 2
     assert tree_equal(slot_of(lib3, 0), saved)  # parameters, agent, dataset, counters
@@ -317,6 +329,30 @@ def test_switch_to_new_copies_live_and_takes_fresh_cusum():
     assert tree_equal(switch(lib, jnp.int32(0), fresh, 7, params), lib)
 
 
+def test_density_floor_bounds_each_step_and_sets_the_delay():
+    """A stream far from the live model A: each step adds log(p_new + f) - log(p_A + f) to W_new,
+    about log p_new - log f with the floor f = 1e-8, so "new" fires at step ceil(h / that) (numpy
+    float64 replay); with f = 0 (traced: same program) the first step's huge ratio fires at once."""
+    m = models()
+    stream = stream_from(m["B"], 5, 12)
+    mu, var, _ = np_combined(m["A"], np.zeros(TINY.obs_dim), np.zeros(TINY.act_dim))
+    var = var + 1e-6
+    W, fire = 0.0, None
+    for i in range(12):
+        y = np.concatenate([np.asarray(stream.next_obs[i] - stream.obs[i], np.float64),
+                            [float(stream.reward[i])]])
+        W = max(0.0, W + _np_floored(_np_logn(y, y + 2.0 * np.sqrt(var), var))
+                - _np_floored(_np_logn(y, mu, var)))
+        if W > 30.0:
+            fire = i
+            break
+    assert fire is not None and fire >= 3  # 6-7 a step: no single transition can cross h = 30
+    for floor, expected in ((1e-8, fire), (0.0, 0)):
+        params = BASE.params().replace(h=jnp.float32(30.0), density_floor=jnp.float32(floor))
+        _, ev = run_stream(make_library(), stream, m["fresh"], 0, params)
+        assert int(np.argmax(np.asarray(ev.switched))) == expected and ev.was_new[expected]
+
+
 def test_min_steps_gate():
     m = models()
     params = BASE.params().replace(h=jnp.float32(1e6))
@@ -331,10 +367,10 @@ def test_disagreement_gate():
     m = models()
     tr = first(stream_from(m["B"], 2, 1))
     params = BASE.params().replace(h=jnp.float32(1e6))
-    for spread, gate, is_open in ((1.0, 0.5, False), (0.5, 0.5, True), (1.0, 0.8, True)):
+    for spread, gate, is_open in ((1.0, 1.5, False), (0.5, 1.5, True), (1.0, 1.7, True)):
         lib = make_library(cusum_model=constant_ensemble(4, 0.0, spread))
         lib, ev = step(lib, tr, m["fresh"], 0, params.replace(disagreement_gate=jnp.float32(gate)))
-        ref = np.var(spread * (np.arange(3) - 1.0))  # variance of the member means, every dim
+        ref = np.sqrt(D) * np.std(spread * (np.arange(3) - 1.0))  # |std of the member means|_2
         np.testing.assert_allclose(ev.disagreement, ref, rtol=1e-5)
         assert bool(ev.gate_open) == is_open and (lib.W[-1] > 0) == is_open
 
@@ -365,7 +401,7 @@ def test_full_library_stay():
     # the same through detect_step: a stream near, but not at, the live model B (mean 6) is "new"
     near = constant_ensemble(5, 9.0)
     lib2, ev = step(lib, first(stream_from(near, 6, 1)), m["fresh"], 9,
-                    params.replace(h=jnp.float32(10.0)))
+                    params.replace(h=jnp.float32(5.0)))
     assert ev.target == 2
     assert ev.detected and ev.full and not ev.switched and lib2.z == 1 and lib2.n_full_events == 1
 

@@ -11,9 +11,11 @@ from gmbcd_jax.trainer.train import schedule_value
 
 EP = 100  # tiny preset episode length
 # v_target jumps 1.5 -> 6.0 (a reward change far beyond the models' noise), then comes back.
-# h = 200, not the thesis' 100: between changes these small models let max W reach 133 (seeds
-# 0-7; with h = 100, seed 0 on one CPU opened a spurious context 67 steps after the recall),
-# while the change and the recall drive W past 200 within 15 steps.
+# These 32 x 32 models are too uncertain for the public code's gate and floor: their members'
+# spread is above 0.5 once the change moves the states, and their variance puts the "new"
+# Gaussian's density below 1e-8, so neither is used here (with them, W stays 0 on seeds 0-1).
+# h = 200: between changes max W stays below 25 on seeds 0-1, while the change and the recall
+# drive W past 200 within 10 steps.
 RECUR = [{"duration": 1500}, {"duration": 1000, "target_velocity": 6.0},
          {"duration": 1000, "target_velocity": 1.5}]
 DETECT = {"total_steps": 3500, "chunk_episodes": 5,
@@ -21,7 +23,8 @@ DETECT = {"total_steps": 3500, "chunk_episodes": 5,
           "m2ac": {"n_starts": 256},
           "sac": {"hidden": [64, 64], "batch_size": 64, "init_alpha": 0.1},
           "schedule": {"eta_values": [2.0]},
-          "cusum": {"min_steps": 700, "k_max": 3, "h": 200.0}}
+          "cusum": {"min_steps": 700, "k_max": 3, "h": 200.0, "disagreement_gate": 1e6,
+                    "density_floor": 0.0}}
 
 
 def _rows(path):
@@ -88,7 +91,8 @@ def test_learning_signal(tmp_path):
 
 
 SWITCHY = {"total_steps": 1000, "max_events": 1000, "schedule": {"f_values": [30]},
-           "cusum": {"h": 1.0, "min_steps": 10, "disagreement_gate": 1e6, "n_drop": 0}}
+           "cusum": {"h": 1.0, "delta": 0.5, "min_steps": 10, "disagreement_gate": 1e6, "density_floor": 0.0,
+                     "n_drop": 0, "k_max": 8}}
 
 
 def _reference_fits(clock: str, events, total: int, f: int, k_max: int) -> np.ndarray:

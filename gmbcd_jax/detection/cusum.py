@@ -3,6 +3,8 @@
 For every known context k and a "new" hypothesis, W_k = max(0, W_k + log p^C_k(Y|X) - log p^C_z(Y|X))
 with Y = (s' - s, r), X = (s, a), each likelihood from the combined Gaussian (eqs. 2-4) of that
 context's CUSUM ensemble. A switch fires when max_k W_k > h, to the argmax; then every W is reset.
+As in the public MBCD code, which h = 100 was tuned with, every likelihood is log(p + density_floor)
+and the combined variance has 1e-6 added; the gate is on the norm of the members' spread.
 
 Split between static and traced settings: `CusumConfig` (frozen, validated) holds everything;
 `CusumConfig.params()` turns it into `CusumParams`, whose numbers (h, delta, min_steps,
@@ -23,6 +25,7 @@ from gmbcd_jax.models.ensemble import (EnsembleConfig, EnsembleState, combine, e
 from gmbcd_jax.validation import check_choice, check_number
 
 NEW_MODES = ("std", "var")
+VAR_EPS = 1e-6  # added to the combined variance (public code)
 FULL_LIBRARY_MODES = ("stay", "recycle_lru")
 
 
@@ -33,6 +36,7 @@ class CusumParams:
     delta: jax.Array              # shift of the "new" hypothesis
     min_steps: jax.Array          # W updates only once the live context has > min_steps samples
     disagreement_gate: jax.Array  # ... and while the live CUSUM ensemble's disagreement is below it
+    density_floor: jax.Array      # every likelihood is log(p + density_floor); 0 = none
     n_drop: jax.Array             # transitions removed from the old context's dataset on a switch
     new_mode: str = struct.field(pytree_node=False, default="std")
     full_library: str = struct.field(pytree_node=False, default="stay")
@@ -42,8 +46,13 @@ class CusumParams:
 class CusumConfig:
     """CUSUM detector and context library settings (thesis h = 100; public-code gates).
 
-    new_mode: "std" shifts the new hypothesis' mean by delta standard deviations towards the
-      observation (public code); "var" by delta * diag(Sigma) (thesis eq. 16).
+    new_mode: the "new" hypothesis is the live model's Gaussian centred delta * scale away from the
+      observation (eqs. 16-17), scale = the standard deviation for "std" (public code) or
+      diag(Sigma) for "var" (thesis eq. 16 as written).
+    disagreement_gate: W moves only while the L2 norm over output dims of the live CUSUM
+      ensemble's member-mean standard deviations is below it (public code's max_std).
+    density_floor: added to every likelihood before the log (public code: 1e-8), which bounds
+      what one outlying transition adds to W.
     full_library: what a "new" detection does when all k_max slots are taken: "stay" keeps the
       live context (W reset, counted in n_full_events); "recycle_lru" overwrites the least recently
       used non-live context with the new one (also counted in n_full_events).
@@ -54,6 +63,7 @@ class CusumConfig:
     new_mode: str = "std"
     min_steps: int = 5000
     disagreement_gate: float = 0.5
+    density_floor: float = 1e-8
     n_drop: int = 100
     full_library: str = "stay"
     k_max: int = 8
@@ -65,6 +75,7 @@ class CusumConfig:
         check_choice(f"{where}new_mode", self.new_mode, NEW_MODES)
         check_number(f"{where}min_steps", self.min_steps, lo=0, integer=True)
         check_number(f"{where}disagreement_gate", self.disagreement_gate, lo=0, lo_open=True)
+        check_number(f"{where}density_floor", self.density_floor, lo=0)
         check_number(f"{where}n_drop", self.n_drop, lo=0, integer=True)
         check_choice(f"{where}full_library", self.full_library, FULL_LIBRARY_MODES)
         check_number(f"{where}k_max", self.k_max, lo=2, integer=True)
@@ -74,20 +85,26 @@ class CusumConfig:
         return CusumParams(h=jnp.float32(self.h), delta=jnp.float32(self.delta),
                            min_steps=jnp.int32(self.min_steps),
                            disagreement_gate=jnp.float32(self.disagreement_gate),
+                           density_floor=jnp.float32(self.density_floor),
                            n_drop=jnp.int32(self.n_drop),
                            new_mode=self.new_mode, full_library=self.full_library)
 
 
-def new_hypothesis_log_prob(y, mean, var, delta, new_mode: str) -> jax.Array:
-    """The "new" hypothesis (eqs. 16-17): log N(y; mean + delta * scale * sign(y - mean), diag(var)),
-    with scale = sqrt(var) for new_mode "std", var for "var"."""
+def new_hypothesis_log_prob(y, var, delta, new_mode: str) -> jax.Array:
+    """The "new" hypothesis (eqs. 16-17): log N(y; y + delta * scale, diag(var)), with scale = sqrt(var)
+    for new_mode "std", var for "var"; it depends on y only through its shape."""
     scale = jnp.sqrt(var) if new_mode == "std" else var
-    return gaussian_log_prob(y, mean + delta * scale * jnp.sign(y - mean), var)
+    return gaussian_log_prob(y, y + delta * scale, var)
+
+
+def floored(log_p, density_floor) -> jax.Array:
+    """log(p + density_floor) from log p."""
+    return jnp.logaddexp(log_p, jnp.log(density_floor))
 
 
 def ensemble_disagreement(member_means) -> jax.Array:
-    """Mean over output dims of the variance of the member means (eq. 4's second term), axis 0 = members."""
-    return jnp.var(member_means, axis=0).mean(-1)
+    """L2 norm over output dims of the standard deviation of the member means (axis 0 = members)."""
+    return jnp.linalg.norm(jnp.std(member_means, axis=0), axis=-1)
 
 
 def context_log_likelihoods(ens_cfg: EnsembleConfig, cusum_models: EnsembleState, obs, act, reward,
@@ -95,14 +112,16 @@ def context_log_likelihoods(ens_cfg: EnsembleConfig, cusum_models: EnsembleState
     """Log-likelihoods of Y given X under every library slot's CUSUM ensemble.
 
     cusum_models has a leading K_max axis. Returns (loglik_known [K_max], loglik_new, disagreement):
-    the combined-Gaussian log-likelihood per slot, the "new" hypothesis built from live slot z, and
-    the live ensemble's disagreement at X.
+    the combined-Gaussian log-likelihood per slot, the "new" hypothesis built from live slot z (both
+    floored), and the live ensemble's disagreement at X.
     """
     y = model_targets(obs, reward, next_obs)
     mean, var = jax.vmap(lambda m: ensemble_apply(ens_cfg, m, obs, act))(cusum_models)  # [K, N, ..., d]
     mu, v = jax.vmap(combine)(mean, var)                                                # [K, ..., d]
-    loglik_known = gaussian_log_prob(y, mu, v)
-    loglik_new = new_hypothesis_log_prob(y, mu[z], v[z], params.delta, params.new_mode)
+    v = v + VAR_EPS
+    loglik_known = floored(gaussian_log_prob(y, mu, v), params.density_floor)
+    loglik_new = floored(new_hypothesis_log_prob(y, v[z], params.delta, params.new_mode),
+                         params.density_floor)
     return loglik_known, loglik_new, ensemble_disagreement(mean[z])
 
 
