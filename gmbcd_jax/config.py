@@ -166,7 +166,11 @@ PRESET_DEFAULTS: dict[str, dict] = {
               "m2ac": {"n_starts": 2000, "horizon": 5},
               "sac": {"hidden": [64, 64], "batch_size": 128},
               "schedule": {"d_sub_size": 2048, "sim_capacity": 20000},
-              "cusum": {"dataset_capacity": 60000, "k_max": 4}},
+              # Its small models spread more (median 0.62) and are less sure than the public
+              # code's, whose gate (0.5) and floor (1e-8) then detect nothing; these detected
+              # abrupt_leg's change in 2-4 steps with no alarm before it (docs/RESULTS.md).
+              "cusum": {"dataset_capacity": 60000, "k_max": 4, "disagreement_gate": 1.0,
+                        "density_floor": 1e-30}},
     # Test-sized: seconds per few thousand steps.
     "tiny": {"env": {"episode_length": 100},
              "total_steps": 1000, "chunk_episodes": 5, "metrics_block": 50,
