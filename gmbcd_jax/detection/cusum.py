@@ -8,9 +8,9 @@ and the combined variance has 1e-6 added; the gate is on the norm of the members
 
 Split between static and traced settings: `CusumConfig` (frozen, validated) holds everything;
 `CusumConfig.params()` turns it into `CusumParams`, whose numbers (h, delta, min_steps,
-disagreement_gate, n_drop) are traced leaves, so sweeping them (or vmapping over them) reuses one
-compilation, while the two choices (new_mode, full_library) and the library shape (k_max,
-dataset_capacity) are static.
+disagreement_gate, density_floor, n_drop) are traced leaves, so sweeping them (or vmapping over
+them) reuses one compilation, while the two choices (new_mode, full_library) and the library
+shape (k_max, dataset_capacity) are static.
 """
 from __future__ import annotations
 
