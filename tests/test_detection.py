@@ -346,7 +346,7 @@ def test_density_floor_bounds_each_step_and_sets_the_delay():
         if W > 30.0:
             fire = i
             break
-    assert fire is not None and fire >= 3  # 6-7 a step: no single transition can cross h = 30
+    assert fire is not None and fire >= 3  # at most 7.7 a step: no single transition crosses h = 30
     for floor, expected in ((1e-8, fire), (0.0, 0)):
         params = BASE.params().replace(h=jnp.float32(30.0), density_floor=jnp.float32(floor))
         _, ev = run_stream(make_library(), stream, m["fresh"], 0, params)
