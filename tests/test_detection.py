@@ -141,8 +141,7 @@ def test_config_validation():
     CusumConfig().validate()
     for field, value in [("h", 0.0), ("delta", -1.0), ("new_mode", "sigma"), ("min_steps", 1.5),
                          ("disagreement_gate", 0.0), ("density_floor", -1e-8), ("n_drop", -1),
-                         ("full_library", "lru"),
-                         ("k_max", 1)]:
+                         ("full_library", "lru"), ("k_max", 1)]:
         with pytest.raises(ConfigError) as err:
             CusumConfig(**{field: value}).validate("cusum.")
         assert err.value.field == f"cusum.{field}"

@@ -25,8 +25,8 @@ from gmbcd_jax.models.ensemble import (EnsembleConfig, EnsembleState, combine, e
 from gmbcd_jax.validation import check_choice, check_number
 
 NEW_MODES = ("std", "var")
-VAR_EPS = 1e-6  # added to the combined variance (public code)
 FULL_LIBRARY_MODES = ("stay", "recycle_lru")
+VAR_EPS = 1e-6  # added to the combined variance (public code)
 
 
 @struct.dataclass
