@@ -73,9 +73,9 @@ def buffer_sample_mixed(real: RingBuffer, sim: RingBuffer, key: jax.Array, batch
 
 
 def valid_index(buf: RingBuffer, i: jax.Array) -> jax.Array:
-    """Maps i in [0, count) (0 = oldest) to its storage position."""
-    start = jnp.where(buf.count < buf.capacity, 0, buf.ptr)
-    return (start + i) % buf.capacity
+    """Maps i in [0, count) (0 = oldest) to its storage position: the valid entries are the
+    count positions before ptr, also after a clear or a drop."""
+    return (buf.ptr - buf.count + i) % buf.capacity
 
 
 def recent_indices(buf: RingBuffer, m: int) -> tuple[jax.Array, jax.Array]:
@@ -83,6 +83,11 @@ def recent_indices(buf: RingBuffer, m: int) -> tuple[jax.Array, jax.Array]:
     age = m - jnp.arange(m)  # 1 = newest
     idx = (buf.ptr - age) % buf.capacity
     return idx, age <= buf.count
+
+
+def buffer_clear(buf: RingBuffer, pred: jax.Array | bool = True) -> RingBuffer:
+    """Empties the buffer where pred holds (the storage is kept; later writes go on from ptr)."""
+    return buf.replace(count=jnp.where(pred, 0, buf.count))
 
 
 def buffer_drop_last(buf: RingBuffer, n: jax.Array) -> RingBuffer:

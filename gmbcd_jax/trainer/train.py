@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from gmbcd_jax.agents.sac import sac_init, sac_train, select_action
-from gmbcd_jax.buffers import (RingBuffer, Transition, buffer_add_batch, buffer_init,
+from gmbcd_jax.buffers import (RingBuffer, Transition, buffer_add_batch, buffer_clear, buffer_init,
                                buffer_sample, buffer_sample_mixed, transition_zeros)
 from gmbcd_jax.config import Config
 from gmbcd_jax.detection.cusum import CusumParams
@@ -269,7 +269,7 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
             z_old = lib.z
             fresh = jax.tree.map(lambda x: x[jnp.minimum(lib.n_contexts, cfg.k_max - 1)], rs.spare_cusum)
             lib, ev = detect_step(ens_cfg, lib, tr, fresh, rs.t, p.cusum)
-            sim = sim.replace(count=jnp.where(ev.switched, 0, sim.count))  # D_model <- {}
+            sim = buffer_clear(sim, ev.switched)  # D_model <- {}
             logged = ev.switched | ev.full
             at = jnp.where(logged, events.n, cfg.max_events)  # out of range: dropped
             events = EventLog(step=events.step.at[at].set(rs.t, mode="drop"),
