@@ -111,7 +111,8 @@ def test_metrics_are_finite_and_work_follows_the_schedule(recur_run):
         events = jax.tree.map(lambda x: np.asarray(x)[r], res.state.events)
         due, n = _reference_fits("global", events, cfg.total_steps, f, cfg.k_max)
         warm = (due == 1) & (n >= cfg.schedule.learning_starts)  # new contexts wait again
-        assert tot["sac_updates"][r] == warm.sum() * round(cfg.schedule.eta_values[0] * f) < fits * 200
+        per_fit = round(cfg.schedule.eta_values[0] * f)
+        assert tot["sac_updates"][r] == warm.sum() * per_fit < fits * per_fit
         assert sum(int(x["n_fits"]) for x in rows if x["seed"] == str(r)) == fits
         assert steps[r].sum() <= cfg.total_steps
 
