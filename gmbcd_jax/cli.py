@@ -2,31 +2,63 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
+import logging
 import os
 import sys
+import warnings
 
-from gmbcd_jax.validation import ConfigError
+from gmbcd_jax.validation import PRESETS, ConfigError, check_run_args, listing, load
+
+EPILOG = """presets (--preset):
+{presets}
+
+exit codes:
+  0  done
+  2  bad input, or a refusal: results that would be overwritten, a --resume of a different run,
+     a results folder that another run is writing (its PID is named); nothing was written
+  3  the run failed: NaN/Inf (the component, seed and steps are named) or a checkpoint failure
+
+a run writes, in --out (default results/<name>/):
+  experiment.json                 the study, its contexts and each algorithm's config
+  episodes.csv contexts.csv events.csv (loglik.csv)   every algorithm's metrics, merged
+  summary.md summary.json returns.png (loglik.png)    the analysis
+  <algo>/                         that algorithm's tables, config.json, checkpoints/ (--resume)
+"""
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line (exit code 2)."""
+
+    def error(self, message):
+        self.exit(2, f"error: {self.prog}: {message} (see --help)\n")
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m gmbcd_jax", description=__doc__)
+    presets = "\n".join(f"  {name:<7} {about}" for name, about in PRESETS.items())
+    p = _Parser(prog="python -m gmbcd_jax", description=__doc__, epilog=EPILOG.format(presets=presets),
+                formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
-    e = sub.add_parser("experiment", help="run a thesis study (or a YAML study/scenario file)")
-    e.add_argument("name", help="a study or suite name (see `list`) or a path to a YAML file")
-    e.add_argument("--seeds", type=int, help="number of seeds (default: the study's)")
-    e.add_argument("--algos", help="comma-separated algorithms: game_mbcd,mbcd,pal,sac")
+    e = sub.add_parser("experiment", help="run a thesis study (or a YAML study/scenario file)",
+                       epilog=EPILOG.format(presets=presets), formatter_class=argparse.RawDescriptionHelpFormatter)
+    e.add_argument("name", metavar="NAME", help="a study or suite name (see `list`) or a path to a YAML file")
+    e.add_argument("--seeds", type=int, help="number of seeds (default: the study's; at most 2 at the quick preset)")
+    e.add_argument("--algos", help="comma-separated algorithms: game_mbcd,mbcd,pal,sac (default: the study's)")
     e.add_argument("--steps", type=int, help="env steps per run (scales the scenario)")
-    e.add_argument("--preset", help="thesis (Appendix B sizes) or quick (CPU-sized); "
-                   "default: thesis on an accelerator, quick on a CPU")
+    e.add_argument("--preset", help=f"one of {', '.join(PRESETS)} (below); default: thesis on an "
+                   "accelerator, quick on a CPU")
     e.add_argument("--out", help="results directory (default results/<name>; for a suite, the "
                    "folder of its studies' directories, default results/)")
     e.add_argument("--force", action="store_true", help="overwrite an existing results directory")
-    e.add_argument("--resume", action="store_true", help="continue from the last checkpoints")
-    e.add_argument("--no-progress", action="store_true")
+    e.add_argument("--resume", action="store_true", help="continue the same run from its last checkpoints")
+    e.add_argument("--no-progress", action="store_true", help="no progress bar")
+    e.add_argument("--verbose", action="store_true", help="show third-party warnings and messages")
     r = sub.add_parser("results", help="merge the algorithms' saved metrics and re-draw figures and tables")
-    r.add_argument("name", help="a study name (results/<name>) or a results directory")
+    r.add_argument("name", metavar="NAME", help="a study name (results/<name>) or a results directory")
     r.add_argument("--out", help="results directory (default results/<name>)")
-    sub.add_parser("list", help="list the built-in studies")
+    r.add_argument("--verbose", action="store_true", help="show third-party warnings and messages")
+    sub.add_parser("list", help="list the built-in studies (and suites) with what each runs")
     return p
 
 
@@ -37,26 +69,40 @@ def _enable_compilation_cache() -> None:
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "2")
 
 
+def _import_runtime(verbose: bool):
+    """The study runner (jax, MuJoCo); unless verbose, their import chatter, warnings, logs and
+    MuJoCo's warning log file (MUJOCO_LOG.TXT) stay off the terminal and the disk."""
+    if not verbose:
+        warnings.simplefilter("ignore")
+        logging.getLogger("jax").setLevel(logging.ERROR)
+    with contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO()):
+        import mujoco
+        from gmbcd_jax.experiments import study
+    if not verbose:
+        mujoco.set_mju_user_warning(lambda message: None)
+    return study
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    _enable_compilation_cache()
     try:
-        from gmbcd_jax.experiments import study as studies
         if args.command == "list":
-            print("\n".join(studies.known_studies()))
+            print(listing())
             return 0
         if args.command == "results":
             out = args.out or (args.name if os.path.isdir(args.name) else os.path.join("results", args.name))
             if not os.path.exists(os.path.join(out, "experiment.json")):
                 raise ConfigError("NAME", args.name, f"no saved metrics in {out} (run `make experiment` first)")
-            for path in studies.redraw(out):
+            for path in _import_runtime(args.verbose).redraw(out):
                 print(path)
             return 0
-        s = studies.load(args.name)
-        outs = studies.run_study(
-            s, seeds=args.seeds, algorithms=args.algos.split(",") if args.algos else None,
-            steps=args.steps, preset=args.preset, out=args.out, force=args.force,
-            resume=args.resume, progress=not args.no_progress)
+        s = load(args.name)  # every input is checked before jax and MuJoCo are imported
+        algorithms = args.algos.split(",") if args.algos is not None else None
+        check_run_args(args.seeds, algorithms, args.steps, args.preset)
+        _enable_compilation_cache()
+        outs = _import_runtime(args.verbose).run_study(
+            s, seeds=args.seeds, algorithms=algorithms, steps=args.steps, preset=args.preset,
+            out=args.out, force=args.force, resume=args.resume, progress=not args.no_progress)
         for out in outs:
             print(f"[gmbcd_jax] results in {out}: summary.md, returns.png, episodes.csv")
         return 0

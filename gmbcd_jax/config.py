@@ -24,11 +24,9 @@ from gmbcd_jax.envs.halfcheetah import EnvConfig
 from gmbcd_jax.models.ensemble import EnsembleConfig
 from gmbcd_jax.models.training import FitConfig
 from gmbcd_jax.rollouts.m2ac import M2ACConfig
-from gmbcd_jax.validation import ConfigError, check_choice, check_keys, check_number
+from gmbcd_jax.validation import ALGORITHMS, PRESETS, ConfigError, check_choice, check_keys, check_number
 
-ALGORITHMS = ("game_mbcd", "mbcd", "pal", "sac")
 CLOCKS = ("global", "context")
-PRESETS = ("thesis", "quick", "tiny")
 
 
 @dataclasses.dataclass(frozen=True)

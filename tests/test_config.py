@@ -2,8 +2,7 @@
 import pytest
 
 from gmbcd_jax.config import make_config
-from gmbcd_jax.experiments.study import load_study
-from gmbcd_jax.validation import ConfigError
+from gmbcd_jax.validation import ConfigError, load_study
 
 BAD = [
     ({"model": {"n_membrs": 3}}, "model.n_membrs", "did you mean 'n_members'"),

@@ -9,109 +9,25 @@ import dataclasses
 import fcntl
 import json
 import os
-import pathlib
-import shutil
-from typing import Any, Mapping, Sequence
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import yaml
 
-from gmbcd_jax.config import ALGORITHMS, PRESETS, make_config
+from gmbcd_jax.config import make_config, to_dict
 from gmbcd_jax.envs import schedules
 from gmbcd_jax.models.ensemble import ensemble_apply, gaussian_log_prob, model_targets
 from gmbcd_jax.trainer import runner
-from gmbcd_jax.validation import ConfigError, check_choice, check_keys, check_number
+from gmbcd_jax.validation import ConfigError, Study, Suite, check_run_args, check_same_run
 
-STUDY_DIR = pathlib.Path(__file__).resolve().parents[2] / "experiments"
-STUDY_KEYS = ("name", "scenario", "contexts", "scenario_steps", "algorithms", "seeds", "steps",
-              "record", "overrides")
 RESULT_FILES = ("episodes", "contexts", "events", "loglik")
 QUICK_SEEDS = 2
-
-
-@dataclasses.dataclass(frozen=True)
-class Study:
-    name: str
-    contexts: tuple            # the scenario as a list of context dicts
-    algorithms: tuple
-    seeds: int
-    steps: int
-    record: Mapping[str, int] | None = None   # {start, length, batch}: the Figure-4 window
-    overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)  # per preset
-
-
-def known_studies() -> list[str]:
-    return sorted(p.stem for p in STUDY_DIR.glob("*.yaml"))
-
-
-def load_study(name_or_path: str) -> Study:
-    """A study by name (experiments/<name>.yaml) or from a user's YAML path."""
-    path = _study_path(name_or_path)
-    return _study_from(path, _read_yaml(path))
-
-
-def _read_yaml(path: pathlib.Path):
-    with open(path) as f:
-        return yaml.safe_load(f)
-
-
-def _study_from(path: pathlib.Path, doc) -> Study:
-    if not isinstance(doc, Mapping):
-        raise ConfigError(str(path), doc, "must be a YAML mapping")
-    check_keys(f"{path}: ", doc.keys(), STUDY_KEYS)
-    steps = doc.get("steps", 60000)
-    check_number(f"{path}: steps", steps, lo=1, integer=True)
-    if "contexts" in doc:  # a user's scenario file (format in README.md)
-        contexts = doc["contexts"]
-        schedules.from_contexts(contexts, where=f"{path}: contexts")
-        steps = doc.get("steps", sum(c.get("duration", 0) for c in contexts))
-    else:
-        scenario = doc.get("scenario")
-        if scenario is None:
-            raise ConfigError(f"{path}: scenario", None, "is required (a built-in name) unless "
-                              "the file gives `contexts`")
-        contexts = schedules.builtin_contexts(scenario, doc.get("scenario_steps", steps))
-    algorithms = tuple(doc.get("algorithms", ("game_mbcd", "mbcd", "pal")))
-    for i, a in enumerate(algorithms):
-        check_choice(f"{path}: algorithms[{i}]", a, ALGORITHMS)
-    record = doc.get("record")
-    if record is not None:
-        check_keys(f"{path}: record.", record.keys(), ("start", "length", "batch"))
-    overrides = doc.get("overrides", {}) or {}
-    check_keys(f"{path}: overrides.", overrides.keys(), PRESETS)
-    return Study(name=doc.get("name", path.stem), contexts=tuple(contexts), algorithms=algorithms,
-                 seeds=int(doc.get("seeds", 5)), steps=int(steps), record=record, overrides=overrides)
+LOCK = ".lock"  # in each algorithm's results folder, naming the PID of the run writing it
 
 
 def default_preset() -> str:
     return "quick" if jax.default_backend() == "cpu" else "thesis"
-
-
-@dataclasses.dataclass(frozen=True)
-class Suite:
-    """Several studies run together: each algorithm's runs of every study with the same steps,
-    record window and overrides are one vmapped batch (scenarios are traced)."""
-    name: str
-    studies: tuple
-
-
-def load(name_or_path: str) -> Study | Suite:
-    """A study, or a suite (a YAML file with `studies: [names or paths]`)."""
-    path = _study_path(name_or_path)
-    doc = _read_yaml(path)
-    if isinstance(doc, Mapping) and "studies" in doc:
-        check_keys(f"{path}: ", doc.keys(), ("name", "studies"))
-        names = doc["studies"]
-        if not isinstance(names, list) or not names:
-            raise ConfigError(f"{path}: studies", names, "must be a non-empty list of study names or paths")
-        studies = tuple(load_study(n) for n in names)
-        dup = sorted({s.name for s in studies if [t.name for t in studies].count(s.name) > 1})
-        if dup:
-            raise ConfigError(f"{path}: studies", names, f"name the studies {dup} once each")
-        return Suite(name=doc.get("name", path.stem), studies=studies)
-    return _study_from(path, doc)
 
 
 def run_study(study: Study | Suite, *, seeds: int | None = None,
@@ -120,12 +36,8 @@ def run_study(study: Study | Suite, *, seeds: int | None = None,
               resume: bool = False, progress: bool = True) -> list[str]:
     """Runs a study (out: its results directory, default results/<name>) or a suite (out: the
     folder of its studies' directories, default results/); returns the results directories."""
+    check_run_args(seeds, algorithms, steps, preset)
     preset = preset or default_preset()
-    check_choice("PRESET", preset, PRESETS)
-    for i, a in enumerate(algorithms or ()):
-        check_choice(f"ALGOS[{i}]", a, ALGORITHMS)
-    if seeds is not None:
-        check_number("SEEDS", seeds, lo=1, integer=True)
     if isinstance(study, Suite):
         root, studies = out or "results", study.studies
         dirs = [os.path.join(root, s.name) for s in studies]
@@ -133,12 +45,13 @@ def run_study(study: Study | Suite, *, seeds: int | None = None,
     else:
         studies, dirs = (study,), [out or os.path.join("results", study.name)]
         batch_root = None
-    pad_to = max(len(s.contexts) for s in studies)  # scenarios of one shape stack into a batch
-    plans = [_plan(s, d, seeds, _algorithms(s, algorithms, in_suite=batch_root is not None), steps,
-                   preset, pad_to) for s, d in zip(studies, dirs)]
+    contexts = [_contexts(s) for s in studies]
+    pad_to = max(len(c) for c in contexts)  # scenarios of one shape stack into a batch
+    plans = [_plan(s, c, d, seeds, _algorithms(s, algorithms, in_suite=batch_root is not None), steps,
+                   preset, pad_to) for s, c, d in zip(studies, contexts, dirs)]
     plans = [p for p in plans if p.cfgs]
     if not plans:
-        raise ConfigError("ALGOS", list(algorithms), "names no algorithm of the suite's studies")
+        raise ConfigError("--algos", ",".join(algorithms), "names no algorithm of the suite's studies")
     batches = []  # (algorithm, its plans, the batch's checkpoint directory)
     for i, group in enumerate(_batches(plans)):
         for algo in dict.fromkeys(a for p in group for a in p.cfgs):
@@ -147,32 +60,58 @@ def run_study(study: Study | Suite, *, seeds: int | None = None,
             batches.append((algo, members, os.path.join(batch_root, f"batch{i}", algo) if shared
                             else os.path.join(members[0].out_dir, algo)))
     for p in plans:  # everything is checked before anything is written or compiled
-        _prepare_out(p, force, resume)
+        _check_out(p, preset, force, resume)
     for algo, members, out_dir in batches:
         if len(members) > 1:
             _refuse_overwrite(out_dir, force, resume)
-    for p in plans:
-        with _locked(p.out_dir):
-            _write_experiment(p, preset)
-    for algo, members, out_dir in batches:
-        lanes = [(p, s) for p in members for s in p.seeds]
-        cfg = members[0].cfgs[algo]
-        print(f"[gmbcd_jax] {algo}: {' + '.join(p.study.name for p in members)}, "
-              f"{len(lanes)} runs in one batch")
-        result = runner.run(cfg, [p.scenario for p, _ in lanes], [s for _, s in lanes], out_dir,
-                            resume=resume, progress=progress, label=algo,
-                            run_dirs=[os.path.join(p.out_dir, algo) for p, _ in lanes])
-        if members[0].study.record and cfg.uses_models:
-            _write_loglik(cfg, result.state, algo, lanes)
-    for p in plans:
-        with _locked(p.out_dir):
-            redraw(p.out_dir)
+    algo_dirs = [os.path.join(p.out_dir, a) for p in plans for a in p.cfgs] + [d for *_, d in batches]
+    with _sole_writer(algo_dirs):
+        if force and not resume:  # a study directory without experiment.json holds no run
+            for d in [p.out_dir for p in plans if not os.path.exists(os.path.join(p.out_dir, "experiment.json"))] + algo_dirs:
+                _clear(d)
+        for p in plans:
+            with _locked(p.out_dir):
+                _write_experiment(p, preset)
+        for algo, members, out_dir in batches:
+            lanes = [(p, s) for p in members for s in p.seeds]
+            cfg = members[0].cfgs[algo]
+            print(f"[gmbcd_jax] {algo}: {' + '.join(p.study.name for p in members)}, "
+                  f"{len(lanes)} runs in one batch")
+            result = runner.run(cfg, [p.scenario for p, _ in lanes], [s for _, s in lanes], out_dir,
+                                resume=resume, progress=progress, label=algo,
+                                run_dirs=[os.path.join(p.out_dir, algo) for p, _ in lanes])
+            if members[0].study.record and cfg.uses_models:
+                _write_loglik(cfg, result.state, algo, lanes)
+        for p in plans:
+            with _locked(p.out_dir):
+                redraw(p.out_dir)
     return [p.out_dir for p in plans]
 
 
 @contextlib.contextmanager
+def _sole_writer(dirs: Sequence[str]):
+    """Holds each algorithm results folder's lock file for the whole run; a folder that another run
+    holds is refused, naming that run's PID."""
+    with contextlib.ExitStack() as held:
+        for d in sorted(set(dirs)):
+            runner.check_writable(d)
+            f = held.enter_context(open(os.path.join(d, LOCK), "a+"))
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                f.seek(0)
+                raise ConfigError("--out", d, f"is being written by another run (PID "
+                                  f"{f.read().strip() or 'unknown'}): wait for it to end, or pass "
+                                  "another --out") from None
+            f.truncate(0)
+            f.write(str(os.getpid()))
+            f.flush()
+        yield
+
+
+@contextlib.contextmanager
 def _locked(out_dir: str):
-    """Serialises the writers of a study's shared files (runs of other ALGOS may run beside)."""
+    """Serialises the writers of a study's shared files (runs of other algorithms may run beside)."""
     fd = os.open(out_dir, os.O_RDONLY)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
@@ -210,12 +149,17 @@ class _Plan:
     loglik_batch: int
 
 
-def _plan(study: Study, out_dir: str, seeds, algorithms, steps, preset, pad_to: int) -> _Plan:
+def _contexts(study: Study) -> list[dict]:
+    return list(study.contexts or schedules.builtin_contexts(study.scenario, study.scenario_steps))
+
+
+def _plan(study: Study, contexts: list, out_dir: str, seeds, algorithms, steps, preset,
+          pad_to: int) -> _Plan:
     if seeds is None:  # the quick preset is the CPU default: keep it to minutes
         seeds = min(study.seeds, QUICK_SEEDS) if preset == "quick" else study.seeds
     total = study.steps if steps is None else steps
     scale = total / study.steps
-    contexts = _scaled(study.contexts, scale) if scale != 1 else list(study.contexts)
+    contexts = _scaled(contexts, scale, steps) if scale != 1 else contexts
     scenario = schedules.from_contexts(contexts, where=f"{study.name}: contexts", pad_to=pad_to)
     cfgs = {}
     for algo in algorithms:
@@ -224,8 +168,13 @@ def _plan(study: Study, out_dir: str, seeds, algorithms, steps, preset, pad_to: 
         if study.record:
             over["record_start"] = int(study.record["start"] * scale)
             over["record_length"] = int(study.record["length"] * scale)
-        cfgs[algo] = make_config(algo, preset, over)
-    batch = (int(study.record.get("batch", 200) * max(scale, 1e-9)) or 1) if study.record else 0
+        try:
+            cfgs[algo] = make_config(algo, preset, over)
+        except ConfigError as e:  # the steps the user gave, by the name they gave them
+            if e.field != "total_steps":
+                raise
+            raise ConfigError("--steps" if steps else f"{study.name}: steps", total, e.allowed) from None
+    batch = (int(study.record["batch"] * max(scale, 1e-9)) or 1) if study.record else 0
     return _Plan(study, out_dir, list(range(seeds)), total, contexts, scenario, cfgs, batch)
 
 
@@ -244,63 +193,78 @@ def _batches(plans: Sequence[_Plan]) -> list[list[_Plan]]:
     return groups
 
 
-def _study_path(name_or_path: str) -> pathlib.Path:
-    path = pathlib.Path(name_or_path)
-    if path.suffix in (".yaml", ".yml") and path.exists():
-        return path
-    if name_or_path not in known_studies():
-        raise ConfigError("NAME", name_or_path, f"must be one of {known_studies()} or the path "
-                          "of a YAML study or scenario file")
-    return STUDY_DIR / f"{name_or_path}.yaml"
+def _scaled(contexts: list, scale: float, steps: int) -> list[dict]:
+    """The contexts with their boundaries scaled (so the durations add up to the scaled total)."""
+    ends = np.rint(np.cumsum([c["duration"] for c in contexts]) * scale).astype(int)
+    durations = np.diff(ends, prepend=0)
+    if durations.min() < 1:
+        raise ConfigError("--steps", steps, f"is too few for the scenario's {len(contexts)} contexts")
+    return [dict(c, duration=int(d)) for c, d in zip(contexts, durations)]
 
 
-def _scaled(contexts, scale: float) -> list[dict]:
-    out = [dict(c, duration=max(1, int(round(c["duration"] * scale)))) for c in contexts]
-    return out
+RUN_KEYS = ("name", "steps", "seeds", "preset", "episode_length", "contexts", "configs")
 
 
-def _prepare_out(plan: _Plan, force: bool, resume: bool) -> None:
+def _check_out(plan: _Plan, preset: str, force: bool, resume: bool) -> None:
     """A study's directory takes the algorithms' results; one that holds anything but an earlier
-    run of this study (experiment.json) counts as results throughout."""
-    d = plan.out_dir
-    if os.path.isdir(d) and any(os.scandir(d)) and not os.path.exists(os.path.join(d, "experiment.json")):
+    run of this study (experiment.json) counts as results throughout. A resumed run must be the
+    saved one."""
+    d, saved = plan.out_dir, os.path.join(plan.out_dir, "experiment.json")
+    if not os.path.exists(saved):
         _refuse_overwrite(d, force, resume)
     for algo in plan.cfgs:
         _refuse_overwrite(os.path.join(d, algo), force, resume)
-    runner.check_writable(d)
+    if resume and os.path.exists(saved):
+        doc = _experiment(plan, preset)
+        check_same_run(saved, {k: doc[k] for k in RUN_KEYS})
+
+
+def _holds_results(d: str) -> bool:
+    return os.path.isdir(d) and any(e.name != LOCK for e in os.scandir(d))
 
 
 def _refuse_overwrite(d: str, force: bool, resume: bool) -> None:
     """A directory with results is kept unless forced (or resumed)."""
-    if os.path.isdir(d) and any(os.scandir(d)):
-        if not (force or resume):
-            raise ConfigError("OUT", d, "already holds results: pass FORCE=1 (--force) to "
-                              "overwrite them, --resume to continue, or another OUT=dir")
-        if force and not resume:
-            shutil.rmtree(d)
+    if _holds_results(d) and not (force or resume):
+        raise ConfigError("--out", d, "already holds results: pass --force to overwrite them, "
+                          "--resume to continue, or another --out")
 
 
-def _write_experiment(plan: _Plan, preset: str) -> None:
-    """experiment.json: the study, its true contexts and the configs of the algorithms run so far
-    (a later invocation with other ALGOS on the same steps, seeds and preset adds its own)."""
-    from gmbcd_jax.config import to_dict
+def _clear(d: str) -> None:
+    """Deletes what d holds, except lock files (their runs hold them)."""
+    for e in os.scandir(d):
+        if e.is_dir(follow_symlinks=False):
+            _clear(e.path)
+            if not any(os.scandir(e.path)):
+                os.rmdir(e.path)
+        elif e.name != LOCK:
+            os.remove(e.path)
+
+
+def _experiment(plan: _Plan, preset: str) -> dict:
+    """The study, its true contexts and the configs of the algorithms of this invocation."""
     scn = plan.scenario
     values, starts, truth = (np.asarray(x) for x in (scn.values, scn.start, scn.truth_id))
     rows = [{"type": c.get("type", "stationary"), "duration": int(c["duration"]),
              "leg_factor": float(values[i, 0]), "target_velocity": float(values[i, 1]),
              "wind": float(values[i, 2]), "start": int(starts[i]), "truth_id": int(truth[i])}
             for i, c in enumerate(plan.contexts)]
+    return {"name": plan.study.name, "algorithms": [], "seeds": plan.seeds, "steps": plan.steps,
+            "preset": preset, "episode_length": next(iter(plan.cfgs.values())).episode_length,
+            "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
+            "contexts": rows, "configs": {a: to_dict(c) for a, c in plan.cfgs.items()}}
+
+
+def _write_experiment(plan: _Plan, preset: str) -> None:
+    """experiment.json: the study, its true contexts and the configs of the algorithms run so far
+    (a later invocation with other algorithms on the same steps, seeds and preset adds its own)."""
     path = os.path.join(plan.out_dir, "experiment.json")
-    doc = {"name": plan.study.name, "algorithms": [], "seeds": plan.seeds, "steps": plan.steps,
-           "preset": preset, "episode_length": next(iter(plan.cfgs.values())).episode_length,
-           "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
-           "contexts": rows, "configs": {}}
+    doc = _experiment(plan, preset)
     if os.path.exists(path):
         with open(path) as f:
             old = json.load(f)
         if all(old.get(k) == doc[k] for k in ("seeds", "steps", "preset", "contexts")):
-            doc["configs"] = {a: c for a, c in old.get("configs", {}).items() if a not in plan.cfgs}
-    doc["configs"].update({a: to_dict(c) for a, c in plan.cfgs.items()})
+            doc["configs"] = {**old.get("configs", {}), **doc["configs"]}
     doc["algorithms"] = [a for a in dict.fromkeys(plan.study.algorithms + tuple(doc["configs"]))
                          if a in doc["configs"]]
     with open(path, "w") as f:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 from typing import Any
 
 import jax
@@ -54,21 +55,33 @@ class Checkpointer:
                                   f"{self.directory} failed: {e}") from e
 
     def restore_latest(self, like: Any) -> tuple[int, Any]:
-        """(episode, state) of the newest checkpoint that reads back whole and finite-shaped;
-        a corrupted newer one is reported and skipped."""
+        """(episode, state) of the newest checkpoint that reads back whole and finite-shaped; the
+        corrupted newer ones are reported and moved aside (`<episode>.unusable`), so that the run
+        can write those episodes again."""
         errors = []
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, to_saveable(like))
         for episode in reversed(self.steps()):
             try:
-                abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, to_saveable(like))
                 raw = self._mngr.restore(episode, args=ocp.args.StandardRestore(abstract))
                 _check_like(raw, to_saveable(like))
-                return episode, from_saveable(raw, like)
             except Exception as e:
-                errors.append(f"episode {episode}: {type(e).__name__}: {e}")
+                errors.append(f"episode {episode}: {type(e).__name__}: {''.join(str(e).splitlines()[:1])}")
                 print(f"[gmbcd_jax] checkpoint of episode {episode} in {self.directory} is unusable "
                       f"({type(e).__name__}); trying an older one")
-        raise CheckpointError(f"no usable checkpoint in {self.directory}"
-                              + (": " + "; ".join(errors) if errors else " (none written yet)"))
+                continue
+            self._set_aside([s for s in self.steps() if s > episode])
+            return episode, from_saveable(raw, like)
+        raise CheckpointError(f"no usable checkpoint in {self.directory} ("
+                              + ("; ".join(errors) if errors else "none written yet")
+                              + "): pass --force to start the run over")
+
+    def _set_aside(self, episodes: list[int]) -> None:
+        for episode in episodes:
+            path = os.path.join(self.directory, str(episode))
+            shutil.rmtree(f"{path}.unusable", ignore_errors=True)  # an earlier one of that episode
+            os.replace(path, f"{path}.unusable")
+            print(f"[gmbcd_jax] moved the unusable checkpoint of episode {episode} to {path}.unusable")
+        self._mngr.reload()
 
     def close(self) -> None:
         self._mngr.close()

@@ -24,7 +24,7 @@ from gmbcd_jax.config import Config, to_dict
 from gmbcd_jax.envs.schedules import Scenario, stack
 from gmbcd_jax.trainer.checkpoint import Checkpointer
 from gmbcd_jax.trainer.train import FAULT_BITS, EpisodeMetrics, RunState, make_train, vmap_runs
-from gmbcd_jax.validation import ConfigError
+from gmbcd_jax.validation import ConfigError, check_same_run
 
 BATCH_AXIS = "runs"
 EPISODE_COLUMNS = [f.name for f in dataclasses.fields(EpisodeMetrics)
@@ -58,7 +58,7 @@ def check_writable(out_dir: str) -> None:
             f.write("ok")
         os.remove(probe)
     except OSError as e:
-        raise ConfigError("out", out_dir, f"must be a writable directory ({e.strerror})") from e
+        raise ConfigError("--out", out_dir, f"must be a writable directory ({e.strerror})") from None
 
 
 def make_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh | None:
@@ -135,10 +135,14 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
 
     run_dirs: where each run's metrics go (default out_dir for all; a batch of several studies).
     max_chunks stops after that many chunks (for tests and time-boxed sessions; resume continues).
+    resume continues from the newest usable checkpoint, with the config saved in out_dir only.
     """
     if run_dirs is not None and len(run_dirs) != len(seeds):
         raise ConfigError("run_dirs", len(run_dirs), f"need one directory per seed ({len(seeds)})")
     check_writable(out_dir)
+    saved = os.path.join(out_dir, "config.json")
+    if resume and os.path.exists(saved):
+        check_same_run(saved, to_dict(cfg))
     label = label or cfg.algorithm
     batch = BatchRun(cfg, scenarios, seeds, devices)
     state = batch.init()
