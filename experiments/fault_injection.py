@@ -3,9 +3,9 @@
 Shows, on the tiny preset (CPU, a few minutes), that
 1. a poisoned learning rate (SAC, then the model) stops the run with a report naming the component,
    the seed and the steps, keeps the last good checkpoint and exits non-zero;
-2. a run killed with SIGKILL mid-chunk, then again mid-checkpoint, resumes to the same metrics as
-   an uninterrupted run;
-3. a corrupted newest checkpoint is detected and the previous good one is used.
+2. a run killed with SIGKILL mid-chunk resumes to the same metrics as an uninterrupted run;
+3. a corrupted newest checkpoint is detected, set aside (`<episode>.unusable`) and the previous
+   good one is used: the run finishes with the same metrics as an uninterrupted run.
 """
 from __future__ import annotations
 
@@ -68,23 +68,25 @@ def main() -> int:
     cli([path, "--out", ref])
     ck = os.path.join(run, "game_mbcd", "checkpoints")
     proc = cli([path, "--out", run], wait=False)
-    kill_when(proc, lambda: os.path.isdir(os.path.join(ck, "2")), "during a chunk")
-    proc = cli([path, "--out", run, "--resume"], wait=False)
-    kill_when(proc, lambda: any(n.endswith("-tmp") or n == "6" for n in os.listdir(ck)),
-              "during a checkpoint write")
-    steps = sorted(int(n) for n in os.listdir(ck) if n.isdigit())
-    if len(steps) >= 2:
-        newest = os.path.join(ck, str(steps[-1]))
-        for root, _, files in os.walk(newest):
-            for name in files:
-                with open(os.path.join(root, name), "wb") as f:
-                    f.write(b"corrupted")
-        print(f"  corrupted the newest checkpoint (episode {steps[-1]})")
+    # orbax renames a step's folder once complete: two complete checkpoints (2 and 4) are on disk
+    kill_when(proc, lambda: os.path.isdir(os.path.join(ck, "4")), "during a chunk")
+    newest = os.path.join(ck, str(max(int(n) for n in os.listdir(ck) if n.isdigit())))
+    corrupted = 0
+    for root, _, files in os.walk(newest):
+        for name in files:
+            with open(os.path.join(root, name), "wb") as f:
+                f.write(b"corrupted")
+            corrupted += 1
+    ok &= corrupted > 0
+    print(f"[{'ok' if corrupted else 'FAILED'}] corrupted {corrupted} files of the newest checkpoint ({newest})")
     code, text = cli([path, "--out", run, "--resume"])
-    same = code == 0 and all(filecmp.cmp(os.path.join(ref, n), os.path.join(run, n), shallow=False)
-                             for n in ("episodes.csv", "events.csv", "contexts.csv"))
+    set_aside = f"{newest}.unusable" in text and os.path.isdir(f"{newest}.unusable")
+    same = code == 0 and set_aside and all(
+        filecmp.cmp(os.path.join(ref, n), os.path.join(run, n), shallow=False)
+        for n in ("episodes.csv", "events.csv", "contexts.csv"))
     ok &= same
-    print(f"[{'ok' if same else 'FAILED'}] resumed run equals the uninterrupted one ({run} vs {ref})")
+    print(f"[{'ok' if same else 'FAILED'}] the corrupted checkpoint was set aside and the resumed run "
+          f"equals the uninterrupted one ({run} vs {ref})")
     return 0 if ok else 1
 
 

@@ -75,7 +75,8 @@ CASES = [
 ]
 
 
-def _tree_hash(root: pathlib.Path) -> str:
+def tree_hash(root: pathlib.Path) -> str:
+    """A hash of every path and file content under root."""
     h = hashlib.sha256()
     for p in sorted(root.rglob("*")):
         h.update(str(p.relative_to(root)).encode())
@@ -97,7 +98,7 @@ def test_bad_input_is_one_line_exit_2_and_changes_nothing(tmp_path, text, args, 
         path.write_bytes(text) if isinstance(text, bytes) else path.write_text(text)
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "keep.txt").write_text("earlier results")
-    before = _tree_hash(tmp_path)
+    before = tree_hash(tmp_path)
     res = subprocess.run([sys.executable, "-c", PROBE, "experiment", *args], cwd=tmp_path, env=_env(),
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 2, (res.returncode, res.stdout, res.stderr)  # 99: jax was imported
@@ -108,7 +109,7 @@ def test_bad_input_is_one_line_exit_2_and_changes_nothing(tmp_path, text, args, 
         assert fragment in lines[0], lines[0]
     for internal in ("SEEDS", "ALGOS", "FORCE=1", "OUT=", " total_steps="):
         assert internal not in lines[0]
-    assert _tree_hash(tmp_path) == before
+    assert tree_hash(tmp_path) == before
 
 
 def test_bad_input_fails_in_under_a_second(tmp_path):

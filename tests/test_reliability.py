@@ -2,6 +2,8 @@
 import csv
 import json
 import os
+import pathlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -12,15 +14,17 @@ import numpy as np
 import pytest
 import yaml
 from PIL import Image
+from test_bad_inputs import tree_hash
 
 from gmbcd_jax.cli import main as cli_main
 from gmbcd_jax.config import make_config
 from gmbcd_jax.envs import schedules
 from gmbcd_jax.experiments.analysis import COLUMNS
 from gmbcd_jax.trainer import runner
-from gmbcd_jax.trainer.checkpoint import CheckpointError, Checkpointer
+from gmbcd_jax.trainer.checkpoint import Checkpointer
 from gmbcd_jax.validation import ConfigError
 
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 TINY = {"total_steps": 1000, "chunk_episodes": 2}
 SCN = [{"duration": 500}, {"duration": 500, "target_velocity": 3.0}]
 
@@ -57,9 +61,12 @@ def _study(tmp_path, name="tiny_study"):
     return path
 
 
+def _env():
+    return dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT))
+
+
 def _cli(args):
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.Popen([sys.executable, "-m", "gmbcd_jax", *args], env=env,
+    return subprocess.Popen([sys.executable, "-m", "gmbcd_jax", *args], env=_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -71,45 +78,150 @@ def _wait_for(pred, proc, timeout=600):
         time.sleep(0.05)
 
 
-def test_sigkill_mid_run_and_corrupted_checkpoint_resume_exactly(tmp_path):
-    study = _study(tmp_path)
-    ref = tmp_path / "ref"
-    assert cli_main(["experiment", str(study), "--preset", "tiny", "--out", str(ref), "--no-progress"]) == 0
+def _corrupt(step_dir) -> int:
+    """Overwrites every file of a checkpoint step; returns how many it overwrote."""
+    files = [f for f in step_dir.rglob("*") if f.is_file()]
+    for f in files:
+        f.write_bytes(b"\0garbage" * 8)
+    return len(files)
+
+
+def _steps(ckdir):
+    return sorted(int(p.name) for p in ckdir.iterdir() if p.name.isdigit())
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted run of the tiny study: (study file, results folder)."""
+    root = tmp_path_factory.mktemp("reference")
+    study = _study(root)
+    assert cli_main(["experiment", str(study), "--preset", "tiny", "--out", str(root / "ref"),
+                     "--no-progress"]) == 0
+    assert _steps(root / "ref" / "game_mbcd" / "checkpoints") == [8, 10]
+    return study, root / "ref"
+
+
+def _same_results(out, ref):
+    assert _episodes(out / "episodes.csv") == _episodes(ref / "episodes.csv")
+    for name in ("events.csv", "contexts.csv"):
+        assert (out / name).read_text() == (ref / name).read_text()
+
+
+def _resume(study, out, *args):
+    return cli_main(["experiment", str(study), "--preset", "tiny", "--out", str(out), "--resume",
+                     "--no-progress", *args])
+
+
+def _copy(reference, tmp_path):
+    shutil.copytree(reference[1], tmp_path / "out")
+    return tmp_path / "out", tmp_path / "out" / "game_mbcd" / "checkpoints"
+
+
+def test_sigkill_mid_chunk_resumes_exactly(tmp_path, reference):
+    study, ref = reference
     out = tmp_path / "killed"
     ckdir = out / "game_mbcd" / "checkpoints"
-    # 1) SIGKILL while a chunk runs (after the first checkpoint)
     proc = _cli(["experiment", str(study), "--preset", "tiny", "--out", str(out), "--no-progress"])
-    _wait_for(lambda: (ckdir / "2").is_dir(), proc)
+    _wait_for(lambda: (ckdir / "4").is_dir(), proc)  # orbax renames a step's folder once complete
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    # 2) SIGKILL while a checkpoint is being written: orbax leaves a *.orbax-checkpoint-tmp dir
-    proc = _cli(["experiment", str(study), "--preset", "tiny", "--out", str(out), "--resume", "--no-progress"])
-    _wait_for(lambda: any(p.name.endswith("orbax-checkpoint-tmp") for p in ckdir.iterdir())
-              or (ckdir / "6").is_dir(), proc)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    done = sorted(int(p.name) for p in ckdir.iterdir() if p.name.isdigit())
-    assert done, "no complete checkpoint survived"
-    # 3) corrupt the newest complete checkpoint: the previous good one must be used
-    if len(done) >= 2:
-        for f in (ckdir / str(done[-1])).rglob("*"):
-            if f.is_file() and f.stat().st_size > 64:
-                f.write_bytes(b"\0garbage" * 8)
-    assert cli_main(["experiment", str(study), "--preset", "tiny", "--out", str(out), "--resume",
-                     "--no-progress"]) == 0
-    assert _episodes(out / "episodes.csv") == _episodes(ref / "episodes.csv")
-    with open(ref / "events.csv") as a, open(out / "events.csv") as b:
-        assert a.read() == b.read()
+    assert proc.returncode == -signal.SIGKILL and _steps(ckdir)[-1] < 10  # killed before the end
+    assert _resume(study, out) == 0
+    _same_results(out, ref)
 
 
-def test_all_checkpoints_unreadable_is_a_clear_error(tmp_path):
-    cfg = make_config("sac", "tiny", TINY)
-    runner.run(cfg, schedules.from_contexts(SCN), [0], str(tmp_path), progress=False, max_chunks=1)
-    for f in (tmp_path / "checkpoints").rglob("*"):
-        if f.is_file():
-            f.write_bytes(b"broken")
-    with pytest.raises(CheckpointError, match="no usable checkpoint"):
-        runner.run(cfg, schedules.from_contexts(SCN), [0], str(tmp_path), progress=False, resume=True)
+def test_corrupted_newest_checkpoint_is_set_aside_and_the_run_finishes(tmp_path, reference, capsys):
+    out, ckdir = _copy(reference, tmp_path)
+    assert _corrupt(ckdir / "10") > 0
+    assert _resume(reference[0], out) == 0  # resumes from 8 and writes episode 10 again
+    log = capsys.readouterr().out
+    assert "checkpoint of episode 10" in log and f"to {ckdir / '10'}.unusable" in log
+    assert _steps(ckdir) == [8, 10] and (ckdir / "10.unusable").is_dir()
+    _same_results(out, reference[1])
+    assert _resume(reference[0], out) == 0  # and it resumes again (nothing left to run)
+    _same_results(out, reference[1])
+
+
+def test_stale_tmp_folder_of_a_killed_checkpoint_write_resumes_exactly(tmp_path, reference):
+    out, ckdir = _copy(reference, tmp_path)
+    shutil.rmtree(ckdir / "10")  # killed while writing episode 10: only orbax's tmp folder is left
+    (ckdir / "10.orbax-checkpoint-tmp").mkdir()
+    (ckdir / "10.orbax-checkpoint-tmp" / "partial").write_bytes(b"half a checkpoint")
+    assert _steps(ckdir) == [8]
+    assert _resume(reference[0], out) == 0
+    assert _steps(ckdir) == [8, 10]
+    _same_results(out, reference[1])
+
+
+def test_all_checkpoints_unreadable_is_a_clear_error(tmp_path, reference, capsys):
+    out, ckdir = _copy(reference, tmp_path)
+    assert all(_corrupt(ckdir / str(s)) > 0 for s in _steps(ckdir))
+    assert _resume(reference[0], out) == 3
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no usable checkpoint" in err and "--force" in err
+    assert _steps(ckdir) == [8, 10]  # left as they were for the user to inspect
+
+
+def test_a_second_writer_is_refused_naming_the_holder(tmp_path, reference, capsys):
+    out, _ = _copy(reference, tmp_path)
+    holder = subprocess.Popen(  # another run, writing game_mbcd's folder
+        [sys.executable, "-c", "import sys; from gmbcd_jax.experiments import study; "
+         "study._sole_writer([sys.argv[1]]).__enter__(); print('holding', flush=True); sys.stdin.read()",
+         str(out / "game_mbcd")], env=_env(), stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "holding\n"
+        before = tree_hash(out)
+        for flag in ("--force", "--resume"):
+            assert cli_main(["experiment", str(reference[0]), "--preset", "tiny", "--out", str(out),
+                             flag, "--no-progress"]) == 2
+            assert capsys.readouterr().err.strip() == (
+                f"error: --out='{out / 'game_mbcd'}' is invalid: is being written by another run "
+                f"(PID {holder.pid}): wait for it to end, or pass another --out")
+        assert tree_hash(out) == before
+    finally:
+        holder.communicate("")
+
+
+@pytest.mark.parametrize("args,start", [
+    (["--steps", "2000"], "error: steps=2000 is invalid: --resume continues the run saved in {saved}, which has 1000:"),
+    (["--seeds", "1"], "error: seeds=[0] is invalid: --resume continues the run saved in {saved}, which has [0, 1]:"),
+    (["--preset", "quick"], "error: preset='quick' is invalid: --resume continues the run saved in {saved}, which has 'tiny':"),
+], ids=["steps", "seeds", "preset"])
+def test_resume_refuses_a_different_run(tmp_path, reference, capsys, args, start):
+    out, _ = _copy(reference, tmp_path)
+    before = tree_hash(out)
+    assert _resume(reference[0], out, *args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(start.format(saved=out / "experiment.json")) and len(err.splitlines()) == 1, err
+    assert tree_hash(out) == before
+
+
+def test_resume_refuses_another_study(tmp_path, reference, capsys):
+    out, _ = _copy(reference, tmp_path)
+    before = tree_hash(out)
+    assert _resume(_study(tmp_path, "another_study"), out) == 2
+    assert capsys.readouterr().err.startswith(
+        "error: name='another_study' is invalid: --resume continues the run saved in")
+    assert tree_hash(out) == before
+
+
+def test_resume_refuses_another_config_in_the_runner(tmp_path, reference):
+    out, _ = _copy(reference, tmp_path)
+    cfg = make_config("game_mbcd", "tiny", dict(TINY, cusum={"h": 7.0}))
+    with pytest.raises(ConfigError, match=r"^cusum.h=7.0 is invalid: --resume continues the run saved in"):
+        runner.run(cfg, schedules.from_contexts(SCN), [0, 1], str(out / "game_mbcd"), progress=False, resume=True)
+
+
+@pytest.mark.parametrize("args,line", [
+    (["--steps", "1500"], "error: --steps=1500 is invalid: must be a multiple of env.episode_length (100)"),
+    (["--steps", "1"], "error: --steps=1 is invalid: is too few for the scenario's 2 contexts"),
+], ids=["steps_not_episodes", "steps_too_few"])
+def test_bad_steps_found_by_the_config_change_nothing(tmp_path, reference, capsys, args, line):
+    out, _ = _copy(reference, tmp_path)
+    before = tree_hash(tmp_path)
+    assert cli_main(["experiment", str(reference[0]), "--preset", "tiny", "--out", str(out), "--force", *args]) == 2
+    assert capsys.readouterr().err.strip() == line
+    assert tree_hash(tmp_path) == before
 
 
 def test_existing_results_are_not_overwritten(tmp_path, capsys):
