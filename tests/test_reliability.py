@@ -166,10 +166,11 @@ def test_a_second_writer_is_refused_naming_the_holder(tmp_path, reference, capsy
     out, _ = _copy(reference, tmp_path)
     holder = subprocess.Popen(  # another run, writing game_mbcd's folder
         [sys.executable, "-c", "import sys; from gmbcd_jax.experiments import study; "
-         "study._sole_writer([sys.argv[1]]).__enter__(); print('holding', flush=True); sys.stdin.read()",
+         "held = study._sole_writer([sys.argv[1]]); held.__enter__(); print('holding', flush=True); "
+         "sys.stdin.read()",
          str(out / "game_mbcd")], env=_env(), stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
-        assert holder.stdout.readline() == "holding\n"
+        assert "holding\n" in iter(holder.stdout.readline, "")  # past the imports' chatter
         before = tree_hash(out)
         for flag in ("--force", "--resume"):
             assert cli_main(["experiment", str(reference[0]), "--preset", "tiny", "--out", str(out),
@@ -213,7 +214,7 @@ def test_resume_refuses_another_config_in_the_runner(tmp_path, reference):
 
 
 @pytest.mark.parametrize("args,line", [
-    (["--steps", "1500"], "error: --steps=1500 is invalid: must be a multiple of env.episode_length (100)"),
+    (["--steps", "1550"], "error: --steps=1550 is invalid: must be a multiple of env.episode_length (100)"),
     (["--steps", "1"], "error: --steps=1 is invalid: is too few for the scenario's 2 contexts"),
 ], ids=["steps_not_episodes", "steps_too_few"])
 def test_bad_steps_found_by_the_config_change_nothing(tmp_path, reference, capsys, args, line):
