@@ -53,9 +53,9 @@ def _mlp_flops(sizes) -> int:
     return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
 
 
-def rollout_case(p: dict, seeds: int, model_dtype: str = "float32"):
-    """(fn, args, flops per call): one M2AC rollout call for `seeds` vmapped seeds, each with its
-    own ensemble, policy and start buffer (one seed unbatched)."""
+def rollout_case(p: dict, model_dtype: str = "float32"):
+    """(fn, args, flops per call): one M2AC rollout call of one seed (its ensemble, policy and
+    start buffer)."""
     ens = EnsembleConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, n_members=p["n_members"],
                          hidden=p["model_hidden"])
     sac = SACConfig(hidden=p["sac_hidden"])
@@ -70,18 +70,16 @@ def rollout_case(p: dict, seeds: int, model_dtype: str = "float32"):
 
     per_sample = (ens.n_members * _mlp_flops((ens.in_dim, *ens.hidden, 2 * ens.out_dim))
                   + _mlp_flops((OBS_DIM, *sac.hidden, 2 * ACT_DIM)))
-    flops = seeds * p["horizon"] * p["n_starts"] * per_sample
+    flops = p["horizon"] * p["n_starts"] * per_sample
     fn = lambda m, pp, d, k: m2ac_rollout(ens, m2ac, sac, m, pp, d, k)
-    if seeds == 1:
-        return fn, one(jax.random.key(0)), flops
-    return jax.vmap(fn), jax.vmap(one)(jax.random.split(jax.random.key(0), seeds)), flops
+    return fn, one(jax.random.key(0)), flops
 
 
 def _bench_rollouts(p: dict, out: dict) -> None:
     n = p["matmul_n"]
     a = jax.random.normal(jax.random.key(3), (n, n))
     for name, precision, model_dtype in p["variants"]:
-        fn, args, flops = rollout_case(p, 1, model_dtype)
+        fn, args, flops = rollout_case(p, model_dtype)
         with jax.default_matmul_precision(precision):
             s = timed(jax.jit(fn), *args, max_s=float("inf"), repeats=p["repeats"])
             x = a.astype(jnp.bfloat16) if model_dtype == "bfloat16" else a

@@ -2,9 +2,9 @@
 
 (a) Latency: microseconds per env step inside one jitted `lax.scan` of `scan_steps` steps, at the
 project's EnvConfig, for vmapped batches of 1, 8, 64 and 1024 envs (the trainer always vmaps
-over runs, so "1" is a vmapped batch of one), for one unbatched env, and with the solver's loops
-built each other way (`EnvConfig.solver_loops`: MJX's own, fixed masked scans, unrolled), and
-with the other physics (`EnvConfig.physics`: MJX, or MuJoCo's C engine on the host) by batch.
+over runs, so "1" is a vmapped batch of one), for one unbatched env, and with the other physics
+(`EnvConfig.physics`: MJX, or MuJoCo's C engine on the host) by batch; one host-physics call
+alone by rows and threads (`host_call_us`).
 (b) Solver settings (Newton/CG iterations, line-search iterations, tolerance): each one's
 single-env latency and, in the study (on by default off a GPU), its physics against brax's
 default (4, 50): free rollouts of `study_steps` steps from `study_seeds` reset states under five
@@ -34,7 +34,7 @@ import numpy as np
 from mujoco import mjx
 
 from benchmarks import Deadline, aot_compile, timed
-from gmbcd_jax.envs.halfcheetah import (ACT_DIM, PHYSICS, SOLVER_LOOPS, EnvConfig, EnvParams,
+from gmbcd_jax.envs.halfcheetah import (ACT_DIM, PHYSICS, EnvConfig, EnvParams,
                                         EnvState, HostPhysics, NonStationaryHalfCheetah)
 
 STUDY_JSON = os.path.join(os.path.dirname(__file__), "env_solver.json")  # tracked: travels
@@ -88,14 +88,14 @@ SETTINGS = (  # in the order their latency is measured (the likeliest candidates
 
 PRESETS = {
     "thesis": dict(scan_steps=1000, batches=(1, 8, 64, 1024), repeats=3, settings=SETTINGS,
-                   loops_batches=(1, 8, 1024), loops_modes=SOLVER_LOOPS, setting_steps=200,
+                   setting_steps=200,
                    host_rows=(1, 8, 64, 1024),
                    setting_kinds=("vmap1", "unbatched"),
                    variants=True, study=True, study_steps=1000, study_seeds=8, stride=10, budget_s=300),
     # CPU smoke test: one setting's latency, no study (`study tiny` runs a small one).
     "tiny": dict(scan_steps=20, batches=(1,), repeats=2, setting_steps=20,
                  settings=tuple(s for s in SETTINGS if s.name == "newton_1_1"),
-                 setting_kinds=("vmap1",), variants=False, loops_batches=(1,), loops_modes=SOLVER_LOOPS,
+                 setting_kinds=("vmap1",), variants=False,
                  host_rows=(1, 8),
                  study=False, study_steps=40,
                  study_seeds=1, stride=10, budget_s=120),
@@ -168,11 +168,11 @@ def latency_us(env, state, steps: int, repeats: int) -> tuple[float, float]:
 
 # env options measured beside the default, by the kind in their result keys
 # (env_step_us_<kind>_<mode>_<batch>): (EnvConfig field, modes)
-ENV_OPTIONS = {"loops": ("solver_loops", SOLVER_LOOPS), "physics": ("physics", PHYSICS)}
+ENV_OPTIONS = {"physics": ("physics", PHYSICS)}
 
 
 def variant_us(env: dict, kind: str) -> dict:
-    """{mode: {batch: us per env step}} of an env option (kind "loops": `solver_loops`, "physics")
+    """{mode: {batch: us per env step}} of an env option (kind "physics")
     from the env part: the default mode's are its `env_step_us` (an env part without the option's
     key predates it: "mjx")."""
     key, modes = ENV_OPTIONS[kind]
@@ -369,16 +369,8 @@ def run(preset: str = "thesis", study_on: bool | None = None, budget_s: float | 
             variant(f"physics_{ph}_{n}", e, first(n))
     if p["host_rows"] and not deadline.over():
         out["host_call_us"] = host_call_us(p["host_rows"], reps)
-    # the solver's loops built the other ways (same physics), then one unbatched env
-    variants = {}
-    for n in p["loops_batches"]:
-        for mode in p["loops_modes"]:
-            if mode != env.cfg.solver_loops:
-                env_m = NonStationaryHalfCheetah(EnvConfig(solver_loops=mode))
-                variants[f"loops_{mode}_{n}"] = (env_m, first(n))
-    variants["unbatched_1"] = (env, one)
-    for name, (e, st) in variants.items() if p["variants"] else ():
-        variant(name, e, st)
+    if p["variants"]:  # one unbatched env
+        variant("unbatched_1", env, one)
 
     latency, unbatched, skipped = {default: out["env_step_us"]["1"]}, {}, []
     for kind in p["setting_kinds"]:  # every setting's vmapped latency first, then unbatched

@@ -55,9 +55,6 @@ from gmbcd_jax.trainer.runner import BatchRun
 PRESETS = {
     "thesis": dict(config_preset="thesis", algorithm="game_mbcd", scenario="drift_leg",
                    seeds=(1, 8, 32), steps=6000, probes=True, budget_s=480),
-    # where the CPU's time goes in `make experiment` at the quick preset (3 algorithms x 2 seeds)
-    "quick": dict(config_preset="quick", algorithm="game_mbcd", scenario="drift_leg",
-                  seeds=(2,), steps=7000, probes=True, budget_s=1800),
     "tiny": dict(config_preset="tiny", algorithm="game_mbcd", scenario="drift_leg",
                  seeds=(1,), steps=400, probes=True, budget_s=180),
 }
@@ -370,8 +367,8 @@ def merge(acc: dict, new: dict) -> dict:
 
 
 def trainer_env_us(parts: dict) -> float | None:
-    """The env part's single-env latency with the trainer part's env options (physics, solver
-    loops); None if the env part did not measure them."""
+    """The env part's single-env latency with the trainer part's env physics; None if the env
+    part did not measure it."""
     env, tr = parts["env"], parts.get("trainer") if isinstance(parts.get("trainer"), dict) else {}
     for kind, (key, _) in bench_env.ENV_OPTIONS.items():
         mode = tr.get(key, "mjx")
@@ -420,25 +417,5 @@ def floor_sum_60k(parts: dict, preset: str = "thesis") -> dict:
             "floor_counts": schedule_counts(cfg, 0, cfg.total_steps)}
 
 
-def reproject(trainer: dict, log=print) -> dict:
-    """A saved trainer part with its projections recomputed by this module's cost model (from
-    its recorded episodes and probes: no device needed); seed counts without probes are left."""
-    cfg = config(trainer["preset"], trainer["algorithm"], trainer.get("overrides") or None)
-    out = json.loads(json.dumps(trainer))
-    base = out["by_seeds"].get(str(min(int(k) for k in out["by_seeds"])))
-    for n, r in out["by_seeds"].items():
-        if not isinstance(r.get("probes"), dict):
-            continue
-        r["phase_a"], r["phase_b"] = phases(cfg, r["episodes"], r["window_end"])
-        project(cfg, r, r["probes"]["episodes"], None if r is base else base.get("calibration"), log)
-        out["run_60k_s"][n] = r["run_60k_s"]
-    return out
-
-
 if __name__ == "__main__":
-    if sys.argv[1:2] == ["reproject"]:  # reproject PATH: a saved result (run.py's or this module's)
-        with open(sys.argv[2]) as f:
-            saved = json.load(f)
-        print(json.dumps(reproject(saved["parts"]["trainer"] if "parts" in saved else saved)["run_60k_s"]))
-    else:
-        print(json.dumps(run(sys.argv[1] if len(sys.argv) > 1 else "thesis"), indent=1, default=str))
+    print(json.dumps(run(sys.argv[1] if len(sys.argv) > 1 else "thesis"), indent=1, default=str))

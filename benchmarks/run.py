@@ -30,7 +30,7 @@ import traceback
 import jax
 
 from benchmarks import Deadline, bench_env, bench_trainer
-from gmbcd_jax.envs.halfcheetah import PHYSICS, SOLVER_LOOPS
+from gmbcd_jax.envs.halfcheetah import PHYSICS
 
 PARTS = ("env", "trainer", "peer", "agent", "detection", "models")  # by priority
 BUDGET_S = {  # per part; the trainer's is shared by its seed counts
@@ -155,8 +155,7 @@ def _run_part(name: str, args, budget: float, total: Deadline, res: dict, out_pa
                                 overrides={k: v for k, v in overrides.items() if v} or None)
         return bench_trainer.merge(old, new)
     if name == "env":
-        return bench_env.run(args.preset, budget_s=budget,
-                             **({"loops_modes": tuple(args.env_loops.split(","))} if args.env_loops else {}))
+        return bench_env.run(args.preset, budget_s=budget)
     module = importlib.import_module(f"benchmarks.bench_{name}")
     preset = args.preset
     if preset == "thesis" and args.components == "floors" and name in FLOORS:
@@ -179,8 +178,7 @@ def fastest(res: dict, kind: str) -> str | None:
 
 
 def env_overrides(args, res: dict) -> dict:
-    """The trainer's and the peer's env options from --solver-loops and --physics ("auto": the
-    env part's fastest)."""
+    """The trainer's and the peer's env options from --physics ("auto": the env part's fastest)."""
     out = {}
     for kind, (key, _) in bench_env.ENV_OPTIONS.items():
         value = getattr(args, key)
@@ -270,12 +268,8 @@ def main(argv=None) -> dict:
                     help="trainer seed counts, e.g. 1,8,32")
     ap.add_argument("--steps", type=int, default=None, help="trainer window in env steps (thesis 6000)")
     ap.add_argument("--algos", default=None, help="trainer algorithm (default game_mbcd)")
-    ap.add_argument("--solver-loops", default=None, choices=SOLVER_LOOPS + ("auto",),
-                    help="the trainer's env.solver_loops (auto: the env part's fastest; default: the preset's)")
     ap.add_argument("--physics", default=None, choices=PHYSICS + ("auto",),
                     help="the trainer's and the project sac's env.physics (auto: the env part's fastest)")
-    ap.add_argument("--env-loops", default=None,
-                    help="comma list of the solver_loops modes the env part measures (default: all)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                     help="a trainer config override, e.g. m2ac.model_dtype=bfloat16 (repeatable)")
     ap.add_argument("--budget", default="", help="per-part seconds, e.g. trainer=400,env=200")

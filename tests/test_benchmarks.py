@@ -1,13 +1,8 @@
-"""The benchmark harness's arithmetic: the trainer's cost split and projection, the profile's
-kernel summary (synthetic inputs with known answers; no device, no trainer run), --set
-overrides, and the batched rollout case."""
-import jax
-import numpy as np
+"""The benchmark harness's arithmetic: the trainer's cost split and projection (synthetic
+inputs with known answers; no device, no trainer run), the targets, --set overrides."""
 import pytest
 
-from benchmarks import bench_agent
 from benchmarks import bench_trainer as bt
-from benchmarks.kernel_profile import kernel_summary
 from benchmarks.run import _targets, main, set_overrides
 
 C_STEP, C_WORK, C_ROLL, C_SAC = 1.1e-3, 3e-8, 0.04, 1.4e-4  # the costs the records are built from
@@ -84,37 +79,6 @@ def test_targets_name_the_kind_of_each_60k_figure():
                   "run_60k_basis": {"8": "flat: measured to step 21000, then phase B's time per step"}})
     assert t["game_mbcd_8_seeds_60k_s"] == {"value": 922.0, "limit": 480, "met": False, "basis": "flat"}
     assert t["game_mbcd_1_seed_60k_s"] == {"value": 230.0, "limit": 300, "met": True}  # none recorded
-
-
-def test_kernel_summary_counts_device_kernels_and_their_union():
-    meta = [{"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/device:GPU:0"}},
-            {"ph": "M", "pid": 2, "name": "process_name", "args": {"name": "/host:CPU"}}]
-    x = lambda pid, ts, dur, name: {"ph": "X", "pid": pid, "tid": 0, "ts": ts, "dur": dur, "name": name}
-    events = meta + [x(1, 0, 10, "gemm_fusion_dot_1"), x(1, 5, 10, "loop_add_fusion"),
-                     x(1, 20, 5, "gemm_fusion_dot_1"), x(1, 30, 2, "memcpy32_post"),
-                     x(2, 0, 100, "host work")]
-    s = kernel_summary(events, top=2)
-    assert s["launches"] == 4
-    assert s["busy_s"] == pytest.approx(22e-6)          # [0, 15] + [20, 25] + [30, 32]
-    assert s["device_span_s"] == pytest.approx(32e-6)
-    assert s["class_us"] == {"gemm": 15.0, "loop": 10.0, "copy": 2.0}
-    assert s["top"] == [{"name": "gemm_fusion_dot_1", "us": 15.0, "n": 2},
-                        {"name": "loop_add_fusion", "us": 10.0, "n": 1}]
-
-
-def test_rollout_case_gives_each_seed_its_own_inputs():
-    """Seed i of the vmapped case is the unbatched rollout of seed i's ensemble, policy and buffer;
-    the seeds' inputs, and so their rollouts, differ."""
-    p = bench_agent.PRESETS["tiny"]
-    fn, args, flops = bench_agent.rollout_case(p, 2)
-    fn_1, _, flops_1 = bench_agent.rollout_case(p, 1)
-    assert flops == 2 * flops_1
-    batched = jax.jit(fn)(*args)
-    one = jax.jit(fn_1)
-    for i in range(2):
-        alone = one(*jax.tree.map(lambda x: x[i], args))
-        jax.tree.map(lambda b, a: np.testing.assert_allclose(b[i], a, rtol=1e-5, atol=1e-5), batched, alone)
-    assert not np.allclose(batched[0].next_obs[0], batched[0].next_obs[1])
 
 
 def test_set_overrides_reads_json_values_and_rejects_bad_items():
