@@ -258,7 +258,9 @@ def table(res: dict) -> str:
     return "\n".join(f"{k.ljust(w)}  {v}" for k, v in rows)
 
 
-def main(argv=None) -> dict:
+def parser() -> argparse.ArgumentParser:
+    """The command line of `python -m benchmarks.run` (tests/test_docs_commands.py parses the
+    docs' commands with it)."""
     ap = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="thesis", choices=sorted(BUDGET_S))
     ap.add_argument("--only", default=",".join(PARTS), help="comma list of parts, of: " + ",".join(PARTS))
@@ -278,6 +280,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--components", default="floors", choices=("floors", "full"),
                     help="detection/agent/models: the floor figures only, or their full thesis presets")
     ap.add_argument("--fresh", "--force", action="store_true", help="do not merge into --out")
+    return ap
+
+
+def main(argv=None) -> dict:
+    ap = parser()
     args = ap.parse_args(argv)
     sys.stdout.reconfigure(line_buffering=True)
     only = [p.strip() for p in args.only.split(",") if p.strip()]
