@@ -54,7 +54,8 @@ def _alarm(signum, frame):
     raise PartTimeout("time budget spent (interrupted)")
 
 
-def _versions() -> dict:
+def versions() -> dict:
+    """Python and the versions of the packages the benchmarks use (those installed)."""
     out = {"python": platform.python_version()}
     for name in ("jax", "jaxlib", "flax", "optax", "brax", "mujoco", "mujoco-mjx", "torch",
                  "stable-baselines3", "gymnasium"):
@@ -308,7 +309,7 @@ def main(argv=None) -> dict:
     device = jax.devices()[0].device_kind
     res = {} if args.fresh else _load(args.out, args.preset, device)
     res.update(device=device, backend=jax.default_backend(), jax_version=jax.__version__,
-               preset=args.preset, versions=_versions())
+               preset=args.preset, versions=versions())
     res.setdefault("parts", {})
     res.setdefault("part_seconds", {})
     res.setdefault("part_status", {})
@@ -336,7 +337,7 @@ def main(argv=None) -> dict:
         res["part_seconds"][name] = time.perf_counter() - t0
         write(res, args.out)
         print(f"[bench] {name}: {res['part_seconds'][name]:.0f}s, {res['part_status'][name]}")
-    res["versions"] = _versions()  # torch is imported by now if the peer ran
+    res["versions"] = versions()  # torch is imported by now if the peer ran
     write(res, args.out)
     print(table(res))
     print(f"[bench] wrote {args.out}" + (f" and {os.environ['OUT']}/latest.json" if os.environ.get("OUT") else ""))
