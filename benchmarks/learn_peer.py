@@ -3,13 +3,14 @@ the same brax half_cheetah.xml, reward r = -|v_x - 1.5| - 0.1 ||a||^2 and 1000-s
 
 - sb3: gymnasium's HalfCheetah-v5 with brax's XML, dt 0.05 (frame_skip x the XML's timestep),
   reset noise 0.1, the reward above and a 1000-step time limit (truncation); SB3 SAC at `SB3_SAC`
-  (SB3's defaults otherwise: 256x256, 1 update per env step after a 5000-step random warm-up).
+  (1 update per env step after 5000 steps of uniform random actions; SB3's defaults for the rest),
+  torch on one CPU thread.
 - ours: `make_config("sac", preset, overrides)` with `env.physics=mujoco_c` (MuJoCo's C engine on
   the CPU), the seeds vmapped in one batch, `--set SECTION.FIELD=VALUE` overrides on top.
 
 At each evaluation point (default 10K, 20K, 30K env steps) each run plays one deterministic episode
-(tanh of the policy mean) from a fixed start (`EVAL_SEED`) in its own env: its return and mean
-x-velocity are recorded. Results are merged into `--out` per (agent, settings, seed), with the
+(tanh of the policy mean) in an env of its own from one fixed start per side (`EVAL_SEED`; the two
+sides draw it with their own RNGs): its return and mean x-velocity are recorded. Results are merged into `--out` per (agent, settings, seed), with the
 machine, package versions and wall time, and the returns are printed as a markdown table.
 
 The reference needs `pip install -c constraints.txt -e '.[peer]'` (torch's CPU build: check with
@@ -36,6 +37,12 @@ import jax
 import numpy as np
 
 from benchmarks.run import set_overrides, versions
+from gmbcd_jax.agents.sac import select_action
+from gmbcd_jax.config import make_config, to_dict
+from gmbcd_jax.detection.library import live_slot
+from gmbcd_jax.envs.halfcheetah import EnvParams
+from gmbcd_jax.envs.schedules import builtin
+from gmbcd_jax.trainer.runner import BatchRun
 
 EVAL_SEED = 1234
 EVALS = (10_000, 20_000, 30_000)
@@ -136,10 +143,6 @@ class Ours:
     evaluation episode of each run's live policy on the project's env (default EnvParams)."""
 
     def __init__(self, seeds: Sequence[int], steps: int, overrides: dict, preset: str = "thesis"):
-        from gmbcd_jax.config import make_config
-        from gmbcd_jax.envs.schedules import builtin
-        from gmbcd_jax.trainer.runner import BatchRun
-
         settings = {"total_steps": steps, "env": {"physics": "mujoco_c"}}
         for section, fields in overrides.items():
             settings[section] = {**settings.get(section, {}), **fields}
@@ -149,10 +152,6 @@ class Ours:
 
     def _episode(self, state, key):
         """Rewards and x-velocities of one deterministic episode of state's live policy from reset(key)."""
-        from gmbcd_jax.agents.sac import select_action
-        from gmbcd_jax.detection.library import live_slot
-        from gmbcd_jax.envs.halfcheetah import EnvParams
-
         env, sac_cfg = self.batch.trainer.env, self.cfg.sac
         policy = live_slot(state.lib).agent.policy_params
 
@@ -257,7 +256,6 @@ def main(argv=None) -> list[dict]:
     common = {"machine": machine(), "jax_backend": jax.default_backend()}
     records = []
     if "ours" in agents:
-        from gmbcd_jax.config import to_dict
         ours = Ours(seeds, args.steps, overrides, args.preset)
         runs, wall, _ = ours.run(evals)
         settings = {"steps": args.steps, "preset": args.preset, "set": overrides}
