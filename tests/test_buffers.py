@@ -18,6 +18,7 @@ def _items(ids):
 
 add = jax.jit(lambda b, i: buffer_add(b, _items(i)))
 add_batch = jax.jit(lambda b, ids: buffer_add_batch(b, _items(ids)))
+add_first = jax.jit(lambda b, ids, n: buffer_add_batch(b, _items(ids), n))
 drop = jax.jit(buffer_drop_last)
 clear = jax.jit(buffer_clear)
 
@@ -29,17 +30,22 @@ def _valid(buf):
 
 
 def _replay(seed, n_ops=60):
-    """A random sequence of add / add_batch / drop / clear on the buffer and on a list."""
+    """A random sequence of add / add_batch (all rows or the first n) / drop / clear on the buffer
+    and on a list."""
     rng = np.random.default_rng(seed)
     buf, ring, next_id = buffer_init(CAP, 1, 1), [], 1
     for _ in range(n_ops):
-        op = rng.choice(["add", "batch", "drop", "clear"], p=[0.4, 0.3, 0.2, 0.1])
+        op = rng.choice(["add", "batch", "first", "drop", "clear"], p=[0.3, 0.2, 0.2, 0.2, 0.1])
         if op == "add":
             buf, ring, next_id = add(buf, next_id), ring + [next_id], next_id + 1
         elif op == "batch":
             n = int(rng.choice([3, 10]))  # 10 > CAP: only the last CAP survive
             ids = list(range(next_id, next_id + n))
             buf, ring, next_id = add_batch(buf, jnp.asarray(ids)), ring + ids, next_id + n
+        elif op == "first":  # a traced count of a 5-row batch
+            n = int(rng.integers(0, 6))
+            ids = list(range(next_id, next_id + 5))
+            buf, ring, next_id = add_first(buf, jnp.asarray(ids), n), ring + ids[:n], next_id + 5
         elif op == "drop":
             n = int(rng.integers(0, 5))
             buf, ring = drop(buf, n), ring[:len(ring) - min(n, len(ring))]
@@ -60,7 +66,7 @@ def test_valid_entries_and_recent_window_follow_the_list_model(seed):
             idx, mask = recent_indices(buf, m)
             got = np.asarray(buf.data.reward[idx]).astype(int)[np.asarray(mask)].tolist()
             assert got == ring[-m:], (op, m)
-    assert ops == {"add", "batch", "drop", "clear"}
+    assert ops == {"add", "batch", "first", "drop", "clear"}
 
 
 def test_samples_after_a_clear_come_only_from_rows_written_since():
