@@ -42,19 +42,25 @@ def buffer_add(buf: RingBuffer, item: Transition) -> RingBuffer:
     return RingBuffer(data=data, ptr=(buf.ptr + 1) % cap, count=jnp.minimum(buf.count + 1, cap))
 
 
-def buffer_add_batch(buf: RingBuffer, items: Transition) -> RingBuffer:
-    """Appends a batch in order; only the last `capacity` items survive a batch larger than the buffer."""
+def buffer_add_batch(buf: RingBuffer, items: Transition, n: jax.Array | None = None) -> RingBuffer:
+    """Appends a batch in order; only the last `capacity` items survive a batch larger than the buffer.
+
+    n (traced, batches no larger than the buffer): append only the first n items."""
     cap = buf.capacity
-    n = jax.tree.leaves(items)[0].shape[0]
-    if n > cap:
-        items = jax.tree.map(lambda x: x[n - cap:], items)
-        skipped, n = n - cap, cap
-    else:
-        skipped = 0
-    idx = (buf.ptr + skipped + jnp.arange(n)) % cap
+    size = jax.tree.leaves(items)[0].shape[0]
+    if n is not None:
+        if size > cap:
+            raise ValueError(f"a batch of {size} rows with a traced count needs a buffer of at least "
+                             f"that many rows (capacity {cap})")
+        n = jnp.clip(jnp.asarray(n, jnp.int32), 0, size)
+        idx = jnp.where(jnp.arange(size) < n, (buf.ptr + jnp.arange(size)) % cap, cap)  # cap: dropped
+        data = jax.tree.map(lambda d, x: d.at[idx].set(x, mode="drop"), buf.data, items)
+        return RingBuffer(data=data, ptr=(buf.ptr + n) % cap, count=jnp.minimum(buf.count + n, cap))
+    skipped = max(size - cap, 0)
+    items = jax.tree.map(lambda x: x[skipped:], items)
+    idx = (buf.ptr + skipped + jnp.arange(size - skipped)) % cap
     data = jax.tree.map(lambda d, x: d.at[idx].set(x), buf.data, items)
-    total = skipped + n
-    return RingBuffer(data=data, ptr=(buf.ptr + total) % cap, count=jnp.minimum(buf.count + total, cap))
+    return RingBuffer(data=data, ptr=(buf.ptr + size) % cap, count=jnp.minimum(buf.count + size, cap))
 
 
 def buffer_sample(buf: RingBuffer, key: jax.Array, batch_size: int) -> Transition:

@@ -36,7 +36,9 @@ class ScheduleConfig:
     """When the players move (public-code schedule values).
 
     Every F steps: the model player's best response, M2AC rollouts (once the context has
-    `rollout_start` samples; SAC trains on real data before) and eta * F SAC steps.
+    `rollout_start` samples; SAC trains on real data before) and eta * F SAC steps (once the
+    context holds `learning_starts` samples). The run acts uniformly at random for its first
+    `random_steps` env steps (public code: a new context acts with the copied policy at once).
     F = f_values[i] while the live context's own step counter is below f_bounds[i] (the last
     value after); likewise eta.
     clock: "global" trains when the run's step count t is a multiple of F (thesis Algorithms
@@ -49,6 +51,12 @@ class ScheduleConfig:
     eta_bounds: Sequence[int] = (5000, 20000)
     eta_values: Sequence[float] = (20, 15, 10)
     rollout_start: int = 5000
+    learning_starts: int = 256   # public code: no SAC update before the context holds this many
+    random_steps: int = 256      # uniform random actions for the run's first steps
+    # M2AC horizon over the context's samples: 1 up to m2ac.horizon linearly from the first bound to
+    # the second (public code's set_rollout_length); (0, 0): m2ac.horizon from the first rollout.
+    horizon_ramp: Sequence[int] = (5000, 20000)
+    sac_every: int = 0           # > 0: eta * sac_every SAC steps every sac_every env steps, not with F
     d_sub_size: int = 4096      # M
     sim_capacity: int = 100_000  # |D_sim|
     real_ratio: float = 0.0      # share of real data in SAC batches once rollouts run
@@ -69,6 +77,16 @@ class ScheduleConfig:
         for i, v in enumerate(self.eta_values):
             check_number(f"{where}eta_values[{i}]", v, lo=0)
         check_number(f"{where}rollout_start", self.rollout_start, lo=1, integer=True)
+        check_number(f"{where}learning_starts", self.learning_starts, lo=0, integer=True)
+        check_number(f"{where}random_steps", self.random_steps, lo=0, integer=True)
+        check_number(f"{where}sac_every", self.sac_every, lo=0, integer=True)
+        if len(self.horizon_ramp) != 2:
+            raise ConfigError(f"{where}horizon_ramp", list(self.horizon_ramp),
+                              "must be [start, end] context samples ([0, 0]: no ramp)")
+        for i, b in enumerate(self.horizon_ramp):
+            check_number(f"{where}horizon_ramp[{i}]", b, lo=0, integer=True)
+        if self.horizon_ramp[1] < self.horizon_ramp[0]:
+            raise ConfigError(f"{where}horizon_ramp", list(self.horizon_ramp), "must be [start, end] with start <= end")
         check_number(f"{where}d_sub_size", self.d_sub_size, lo=2, integer=True)
         check_number(f"{where}sim_capacity", self.sim_capacity, lo=1, integer=True)
         check_number(f"{where}real_ratio", self.real_ratio, lo=0, hi=1)
@@ -148,12 +166,18 @@ class Config:
 # What each algorithm and preset changes from the defaults (Appendix B sizes = "thesis").
 ALGORITHM_DEFAULTS: dict[str, dict] = {
     "game_mbcd": {},
+    # MBCD's own code (docs/ALGORITHMS.md): one all-data model, 1-step unmasked rollouts, 20 SAC
+    # steps every env step on model data only, its F schedule and D_sim size, a 10% holdout.
     "mbcd": {"m2ac": {"horizon": 1, "keep_ratio": 1.0, "penalty": 0.0},
-             "schedule": {"f_bounds": [], "f_values": [250], "eta_bounds": [], "eta_values": [20],
-                          "real_ratio": 0.05}},
+             "fit": {"holdout_ratio": 0.1},
+             "schedule": {"f_bounds": [250, 5000, 40000, 60000], "f_values": [10, 100, 250, 5000, 2000],
+                          "eta_bounds": [], "eta_values": [20], "sac_every": 1, "real_ratio": 0.0,
+                          "horizon_ramp": [0, 0], "sim_capacity": 400_000}},
     "pal": {"m2ac": {"horizon": 1, "keep_ratio": 1.0, "penalty": 0.0},
-            "schedule": {"eta_bounds": [], "eta_values": [2]}},
-    "sac": {"schedule": {"f_bounds": [], "f_values": [50], "eta_bounds": [], "eta_values": [1]}},
+            "schedule": {"eta_bounds": [], "eta_values": [2], "horizon_ramp": [0, 0]}},
+    # Stable-Baselines3's SAC: one update every env step after 5000 uniform random steps.
+    "sac": {"schedule": {"f_bounds": [], "f_values": [1], "eta_bounds": [], "eta_values": [1],
+                         "learning_starts": 5000, "random_steps": 5000}},
 }
 # Sections an algorithm never reads: setting them is an error, not a silent no-op.
 UNUSED_SECTIONS = {"game_mbcd": (), "mbcd": (), "pal": ("cusum",), "sac": ("model", "fit", "cusum", "m2ac")}
@@ -179,7 +203,8 @@ PRESET_DEFAULTS: dict[str, dict] = {
              "m2ac": {"n_starts": 64, "horizon": 2},
              "sac": {"hidden": [16, 16], "batch_size": 32, "updates_per_chunk": 8},  # chunks run
              "schedule": {"f_bounds": [], "f_values": [100], "eta_bounds": [], "eta_values": [0.2],
-                          "rollout_start": 200, "d_sub_size": 256, "sim_capacity": 1000},
+                          "rollout_start": 200, "d_sub_size": 256, "sim_capacity": 1000,
+                          "learning_starts": 100, "random_steps": 100, "horizon_ramp": [200, 400]},
              "cusum": {"dataset_capacity": 2000, "k_max": 3, "min_steps": 200}},
 }
 
@@ -211,8 +236,9 @@ def _adapt_algorithm(algorithm: str, preset: str) -> dict:
     d = copy.deepcopy(ALGORITHM_DEFAULTS[algorithm])
     sched = d.setdefault("schedule", {})
     if preset == "tiny":  # keep the tiny schedule's step sizes
-        d["schedule"] = {k: v for k, v in sched.items() if k == "real_ratio"}
+        d["schedule"] = {k: v for k, v in sched.items() if k in ("real_ratio", "horizon_ramp")}
     elif preset == "quick" and algorithm != "sac":
+        sched.pop("sim_capacity", None)  # the preset's, sized to its smaller rollouts
         f, eta = (sched.get(k, getattr(ScheduleConfig, k)) for k in ("f_values", "eta_values"))
         sched["f_values"] = [v * QUICK_F_SCALE for v in f]
         sched["eta_values"] = [v * QUICK_ETA_SCALE for v in eta]
@@ -245,7 +271,8 @@ def from_dict(cls, data: Mapping[str, Any], where: str = ""):
 
 
 def _coerce(field: str, value: Any, default: Any, hint) -> Any:
-    if isinstance(default, (tuple, list)):
+    if isinstance(default, (tuple, list)) or (default is None and "Sequence" in str(hint)
+                                               and value is not None):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(field, value, "must be a list")
         return tuple(value)

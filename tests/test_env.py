@@ -72,6 +72,18 @@ def test_reward_matches_formula(env):
     np.testing.assert_allclose(np.asarray(reward), expected, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("ctrl_cost_on", ["action", "applied"])
+def test_control_cost_charges_the_policy_or_the_applied_action(ctrl_cost_on):
+    env = NonStationaryHalfCheetah(EnvConfig(ctrl_cost_on=ctrl_cost_on))
+    a = np.random.default_rng(3).uniform(-1, 1, 6)
+    params = EnvParams(jnp.float32(0.25), jnp.float32(1.5), jnp.float32(0.0))
+    charged = a.copy()
+    if ctrl_cost_on == "applied":
+        charged[list(CFG.leg_actuators)] *= 0.25
+    expected = -abs(2.0 - 1.5) - 0.1 * (charged ** 2).sum()
+    assert float(env.reward(jnp.float32(2.0), jnp.asarray(a, jnp.float32), params)) == pytest.approx(expected, rel=1e-5)
+
+
 def test_wind_pushes_backwards(env):
     acts = jnp.zeros((STEPS, 6))
     calm = EnvParams.default()

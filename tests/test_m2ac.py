@@ -203,6 +203,29 @@ def test_rollouts_vmap_over_seeds():
             np.testing.assert_allclose(got[s], want, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("keep_schedule", ["constant", "m2ac"])
+def test_a_traced_horizon_takes_a_prefix_of_the_full_rollout(keep_schedule):
+    """Horizon h: the first sum(keep_counts[:h]) rows of the H-step rollout (same draws), zeros
+    after; vmapped with the batch's any-run reduction, each run gets its own prefix."""
+    cfg = M2ACConfig(n_starts=ALL.n_starts, horizon=ALL.horizon, keep_schedule=keep_schedule)
+    args = (_model(), _policy(), _dataset(20)[0], jax.random.key(8))
+    full, _ = rollout(ENS, cfg, SAC, *args)
+    prefix = np.cumsum(cfg.keep_counts)
+    batched = jax.jit(jax.vmap(
+        lambda h: m2ac_rollout(ENS, cfg, SAC, *args, horizon=h,
+                               any_run=lambda p: jax.lax.pmax(p.astype(jnp.int32), "runs") > 0),
+        axis_name="runs"))(jnp.arange(1, cfg.horizon + 1))
+    for h in range(1, cfg.horizon + 1):
+        part, m = rollout(ENS, cfg, SAC, *args, jnp.int32(h))
+        n = int(prefix[h - 1])
+        assert int(m["n_valid"]) == n
+        for got, want, got_b in zip(jax.tree.leaves(part), jax.tree.leaves(full), jax.tree.leaves(batched[0])):
+            np.testing.assert_allclose(got[:n], np.asarray(want)[:n], rtol=1e-6, atol=1e-6)
+            assert not np.any(np.asarray(got[n:]))
+            np.testing.assert_allclose(got_b[h - 1], got, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(m["reward_mean"], np.asarray(full.reward)[:n].mean(), rtol=1e-5)
+
+
 def test_config_errors_name_the_field():
     with pytest.raises(ConfigError, match="m2ac.keep_ratio"):
         M2ACConfig(keep_ratio=0.0).validate()

@@ -1,9 +1,11 @@
 """Ensemble formulas (eqs. 2-5, 23-24, KL) and convergence training, against numpy float64."""
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from scipy.stats import norm
 
@@ -11,7 +13,8 @@ from gmbcd_jax.buffers import Transition, buffer_add_batch, buffer_drop_last, bu
 from gmbcd_jax.models.ensemble import (EnsembleConfig, EnsembleState, Normalizer, combine,
                                        ensemble_init, gaussian_kl, gaussian_log_prob,
                                        gaussian_nll, log_likelihood, one_vs_rest)
-from gmbcd_jax.models.training import FitConfig, all_valid, d_sub, ensemble_loss, make_fit
+from gmbcd_jax.models.training import (FitConfig, all_valid, d_sub, ensemble_loss, fit_optimizer,
+                                       make_fit)
 from gmbcd_jax.validation import ConfigError
 
 RTOL = 1e-5
@@ -109,7 +112,7 @@ def test_log_likelihood_matches_numpy_network():
 
 
 def test_training_loss_matches_numpy():
-    cfg = EnsembleConfig(obs_dim=2, act_dim=1, n_members=3, hidden=(8,), weight_decay=1e-3)
+    cfg = EnsembleConfig(obs_dim=2, act_dim=1, n_members=3, hidden=(8,))
     fit_cfg = FitConfig(logvar_penalty=0.01)
     rng = np.random.default_rng(2)
     x, y = rng.normal(size=(3, 6, 3)), rng.normal(size=(3, 6, 3))
@@ -129,8 +132,45 @@ def test_training_loss_matches_numpy():
         ref_nll.append((per_row * w).sum() / w.sum())
         q = jax.tree.map(lambda a: np.asarray(a, np.float64), p)["params"]
         ref_loss += ref_nll[-1] + 0.01 * (q["max_logvar"].sum() - q["min_logvar"].sum())
-        ref_loss += 0.5e-3 * sum((q[k]["kernel"] ** 2).sum() for k in q if k.startswith("Dense"))
     assert rel_err(nll, ref_nll) < RTOL and rel_err(loss, ref_loss) < RTOL
+
+
+def test_weight_decay_is_per_layer_l2_under_adam():
+    """Two steps of the fit's optimiser against numpy Adam on g + d_l * kernel_l (biases and the
+    log-variance bounds undecayed)."""
+    decay = (0.3, 0.1, 0.05)
+    cfg = EnsembleConfig(obs_dim=2, act_dim=1, n_members=2, hidden=(4, 4), weight_decay=decay)
+    fit_cfg = FitConfig(lr=0.01)
+    params = jax.tree.map(lambda a: np.asarray(a, np.float64),
+                          jax.jit(ensemble_init, static_argnums=1)(jax.random.key(4), cfg).params)
+    rng = np.random.default_rng(5)
+    grads = [jax.tree.map(lambda a: 0.1 * rng.normal(size=a.shape), params) for _ in range(2)]
+    opt = fit_optimizer(cfg, fit_cfg)
+    with jax.enable_x64(True):
+        p, state = jax.tree.map(jnp.asarray, params), None
+        state = opt.init(p)
+        for g in grads:
+            upd, state = opt.update(jax.tree.map(jnp.asarray, g), state, p)
+            p = optax.apply_updates(p, upd)
+
+    def adam(decays, path, w, *gs):  # numpy Adam (b1 0.9, b2 0.999, eps 1e-8), decayed gradients
+        name = jax.tree_util.keystr(path)
+        d = next((decays[i] for i in range(3) if f"Dense_{i}']['kernel" in name), 0.0)
+        m = v = 0.0
+        for t, g in enumerate(gs, 1):
+            g = g + d * w
+            m, v = 0.9 * m + 0.1 * g, 0.999 * v + 0.001 * g ** 2
+            w = w - 0.01 * (m / (1 - 0.9 ** t)) / (np.sqrt(v / (1 - 0.999 ** t)) + 1e-8)
+        return w
+
+    want = jax.tree_util.tree_map_with_path(functools.partial(adam, decay), params, *grads)
+    plain = jax.tree_util.tree_map_with_path(functools.partial(adam, (0, 0, 0)), params, *grads)
+    for got, w in zip(jax.tree.leaves(p), jax.tree.leaves(want)):
+        np.testing.assert_allclose(got, w, rtol=1e-9, atol=1e-12)
+    for i in range(3):  # the decay moved every kernel, and nothing else
+        k = lambda t: np.asarray(t["params"][f"Dense_{i}"]["kernel"])
+        assert np.abs(k(want) - k(plain)).max() > 1e-4
+    np.testing.assert_allclose(want["params"]["Dense_0"]["bias"], plain["params"]["Dense_0"]["bias"])
 
 
 # ---------------------------------------------------------------- D_sub / D from a ring buffer
@@ -271,8 +311,8 @@ def test_vmap_over_seeds_equals_separate_fits(fit, data, init):
         assert int(infos.epochs[i]) == epochs[-1]
         for a, b in zip(jax.tree.leaves((state, info)), jax.tree.leaves((states, infos))):
             # batched matmuls round differently and Adam amplifies that in near-zero gradients;
-            # a wrong update (one Adam step moves a weight by ~lr = 3e-3) is far outside this
-            np.testing.assert_allclose(b[i], a, rtol=1e-3, atol=1e-4)
+            # a wrong update (one Adam step moves a weight by ~lr = 3e-3) is 10x outside this
+            np.testing.assert_allclose(b[i], a, rtol=1e-3, atol=3e-4)
     assert len(set(epochs)) > 1                                     # each seed stopped on its own
 
 

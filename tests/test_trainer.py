@@ -3,6 +3,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy import stats
 
 from gmbcd_jax.config import make_config
 from gmbcd_jax.envs import schedules
@@ -55,6 +56,42 @@ def test_game_mbcd_detects_the_change_and_recalls_context_0(recur_run):
     assert np.asarray(res.state.lib.n_contexts).tolist() == [2, 2]
 
 
+def test_warm_up_horizon_ramp_and_sim_rows_follow_the_schedule(recur_run):
+    """In the recur run's compiled chunk (every setting here is traced), two runs of seed 0 that
+    differ only in learning_starts: uniform random actions for the first random_steps steps in
+    both, no SAC step before learning_starts, and the M2AC horizon and D_sim rows at each training
+    step as the public code's ramp puts them (numpy replay)."""
+    cfg = recur_run[0]
+    s = cfg.schedule
+    batch = runner.BatchRun(cfg, schedules.from_contexts(RECUR), [0, 0])
+    starts = (300, 0)
+    params = batch.place(batch.params.replace(learning_starts=jnp.asarray(starts, jnp.int32)))
+    state, m = batch.chunk(cfg.chunk_episodes)(batch.init(), params)
+    f, eta, n_ep = s.f_values[0], s.eta_values[0], cfg.chunk_episodes
+    train_steps = np.arange(f, n_ep * EP + 1, f)                     # global clock, no switch yet
+    assert int(np.asarray(state.lib.n_switches).max()) == 0
+    for r, start in enumerate(starts):
+        want = [round(eta * f) * sum(1 for t in train_steps if e * EP < t <= (e + 1) * EP and t >= start)
+                for e in range(n_ep)]
+        assert np.asarray(m.n_sac_updates[r]).tolist() == want
+    # horizon: floor(1 + (n - a) / (b - a) * (H - 1)) clipped to [1, H], from rollout_start on
+    (a, b), h_max = s.horizon_ramp, cfg.m2ac.horizon
+    h = {t: int(np.clip(np.floor(1 + (t - a) / (b - a) * (h_max - 1)), 1, h_max))
+         for t in train_steps if t >= s.rollout_start}
+    assert set(h.values()) == {1, h_max}                              # the ramp really ramps here
+    for e in range(n_ep):
+        hs = [v for t, v in h.items() if e * EP < t <= (e + 1) * EP]
+        np.testing.assert_allclose(np.asarray(m.horizon[:, e]), np.mean(hs) if hs else 0.0)
+    rows = sum(sum(cfg.m2ac.keep_counts[:v]) for v in h.values())
+    np.testing.assert_array_equal(np.asarray(state.sim.count), min(rows, s.sim_capacity))
+    # actions: the same uniform draws before random_steps whatever the policy, the policies after
+    actions = np.asarray(state.lib.slots.data.data.action[:, 0, :n_ep * EP])   # [runs, t, act]
+    early, late = actions[:, :s.random_steps], actions[:, max(starts) + 1:]
+    np.testing.assert_array_equal(early[0], early[1])
+    assert stats.kstest(early[0].ravel(), "uniform", args=(-1, 2)).pvalue > 1e-3
+    assert np.abs(late[0] - late[1]).max() > 1e-3
+
+
 def test_metrics_are_finite_and_work_follows_the_schedule(recur_run):
     cfg, res, out = recur_run
     rows = _rows(out / "episodes.csv")
@@ -71,7 +108,10 @@ def test_metrics_are_finite_and_work_follows_the_schedule(recur_run):
     for r in range(2):
         fits = tot["fits"][r]
         assert int(res.state.lib.n_switches[r]) >= 2 and fits == cfg.total_steps // f
-        assert tot["sac_updates"][r] == fits * round(cfg.schedule.eta_values[0] * f)
+        events = jax.tree.map(lambda x: np.asarray(x)[r], res.state.events)
+        due, n = _reference_fits("global", events, cfg.total_steps, f, cfg.k_max)
+        warm = (due == 1) & (n >= cfg.schedule.learning_starts)  # new contexts wait again
+        assert tot["sac_updates"][r] == warm.sum() * round(cfg.schedule.eta_values[0] * f) < fits * 200
         assert sum(int(x["n_fits"]) for x in rows if x["seed"] == str(r)) == fits
         assert steps[r].sum() <= cfg.total_steps
 
@@ -95,18 +135,22 @@ SWITCHY = {"total_steps": 1000, "max_events": 1000, "schedule": {"f_values": [30
                      "n_drop": 0, "k_max": 8}}
 
 
-def _reference_fits(clock: str, events, total: int, f: int, k_max: int) -> np.ndarray:
-    """Fits per step from the switch log, by the clock's rule (numpy, one run)."""
+def _reference_fits(clock: str, events, total: int, f: int, k_max: int):
+    """Fits per step from the switch log, by the clock's rule, and the live context's samples at
+    each step (numpy, one run)."""
     n = int(events.n)
     moves = {int(s): int(z) for s, z, full in zip(events.step[:n], events.target[:n], events.full[:n])
              if not full}
-    z, since, fits = 0, np.zeros(k_max, int), np.zeros(total, int)
-    for t in range(total):  # a slot is fresh (since 0) until first live: "stay" never recycles
+    z, since, steps = 0, np.zeros(k_max, int), np.zeros(k_max, int)
+    fits, live_steps = np.zeros(total, int), np.zeros(total, int)
+    for t in range(total):  # a slot is fresh (0 samples) until first live: "stay" never recycles
         z = moves.get(t, z)
         since[z] += 1
+        steps[z] += 1
+        live_steps[t] = steps[z]
         if (t + 1) % f == 0 if clock == "global" else since[z] >= f:
             fits[t], since[z] = 1, 0
-    return fits
+    return fits, live_steps
 
 
 @pytest.mark.parametrize("clock", ["global", "context"])
@@ -116,7 +160,7 @@ def test_training_periods_follow_the_clock_across_switches(clock, tmp_path):
     res = runner.run(cfg, schedules.builtin("abrupt_vel", 1000), [0], str(tmp_path), progress=False)
     events = jax.tree.map(lambda x: np.asarray(x)[0], res.state.events)
     assert int(res.state.lib.n_switches[0]) >= 3 and int(events.n) < cfg.max_events
-    fits = _reference_fits(clock, events, cfg.total_steps, 30, cfg.k_max)
+    fits = _reference_fits(clock, events, cfg.total_steps, 30, cfg.k_max)[0]
     per_episode = [int(r["n_fits"]) for r in _rows(tmp_path / "episodes.csv")]
     assert per_episode == list(fits.reshape(-1, EP).sum(1))
     if clock == "global":
@@ -129,17 +173,31 @@ def test_schedule_value():
     assert int(schedule_value(jnp.zeros(0, jnp.int32), jnp.array([7]), 123)) == 7
 
 
+# mbcd as its public code trains SAC: eta updates every env step (sac_every = 1), here without
+# switches (h out of reach) so that the live context's sample count is the step count.
+BASELINES = {"mbcd": {"schedule": {"sac_every": 1, "eta_values": [2.0]}, "cusum": {"h": 1e9}},
+             "pal": {}, "sac": {}}
+
+
 @pytest.mark.parametrize("algo", ["mbcd", "pal", "sac"])
 def test_baselines_run_end_to_end(algo, tmp_path):
-    cfg = make_config(algo, "tiny", {"total_steps": 500})
+    cfg = make_config(algo, "tiny", {"total_steps": 500, **BASELINES[algo]})
     res = runner.run(cfg, schedules.builtin("abrupt_vel", 500), [0], str(tmp_path), progress=False)
     rows = _rows(tmp_path / "episodes.csv")
     assert len(rows) == 5 and all(r["nonfinite"] == "0" for r in rows)
     assert all(np.isfinite(float(r["return"])) for r in rows)
     tot = jax.device_get(res.state.totals)
     assert tot["fits"][0] == (0 if algo == "sac" else 5)  # the global clock: every 100th step
-    if algo != "mbcd":
-        assert int(res.state.lib.n_switches[0]) == 0 and int(res.state.lib.n_contexts[0]) == 1
+    assert int(res.state.lib.n_switches[0]) == 0 and int(res.state.lib.n_contexts[0]) == 1
+    # SAC steps: none before the context holds learning_starts samples, then eta per F (pal, sac:
+    # at steps 100, 200, ...) or eta every step (mbcd: steps 100 .. 500)
+    s = cfg.schedule
+    if s.sac_every:
+        want = [round(s.eta_values[0]) * sum(t >= s.learning_starts for t in range(e * EP + 1, (e + 1) * EP + 1))
+                for e in range(5)]
+    else:
+        want = [round(s.eta_values[0] * s.f_values[0]) * ((e + 1) * EP >= s.learning_starts) for e in range(5)]
+    assert [int(r["n_sac_updates"]) for r in rows] == want and sum(want) > 0
 
 
 def test_vmapped_seeds_equal_separate_runs_and_resume_is_exact(tmp_path):

@@ -25,7 +25,7 @@ from brax.mjx import pipeline as mjx_pipeline
 from flax import struct
 from mujoco.mjx._src import solver as mjx_solver
 
-from gmbcd_jax.validation import ConfigError, check_number
+from gmbcd_jax.validation import ConfigError, check_choice, check_number
 
 OBS_DIM = 17
 ACT_DIM = 6
@@ -38,6 +38,9 @@ SOLVER_LOOPS = ("mjx", "scan", "unrolled")
 # "mujoco_c" (MuJoCo's C engine on the host CPU through a callback, the same model and solver
 # settings in float64; one device-host round trip per env step).
 PHYSICS = ("mjx", "mujoco_c")
+# Which action the control cost charges: the policy's ("action", the thesis text) or the one the
+# actuators receive after the leg fault's scaling ("applied", the public code).
+CTRL_COST_ON = ("action", "applied")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +50,7 @@ class EnvConfig:
     leg_actuators: Sequence[int] = (1, 2)
     episode_length: int = 1000
     ctrl_cost: float = 0.1
+    ctrl_cost_on: str = "action"
     solver_iterations: int = 4
     ls_iterations: int = 4
     solver_loops: str = "mjx"
@@ -62,6 +66,7 @@ class EnvConfig:
             check_number(f"{where}leg_actuators[{i}]", a, lo=0, hi=ACT_DIM - 1, integer=True)
         check_number(f"{where}episode_length", self.episode_length, lo=1, integer=True)
         check_number(f"{where}ctrl_cost", self.ctrl_cost, lo=0)
+        check_choice(f"{where}ctrl_cost_on", self.ctrl_cost_on, CTRL_COST_ON)
         check_number(f"{where}solver_iterations", self.solver_iterations, lo=1, integer=True)
         check_number(f"{where}ls_iterations", self.ls_iterations, lo=1, integer=True)
         if self.solver_loops not in SOLVER_LOOPS:
@@ -272,10 +277,14 @@ class NonStationaryHalfCheetah:
         else:
             ps = self._physics(ps0.replace(xfrc_applied=xfrc), ctrl)
         x_velocity = (ps.qpos[0] - ps0.qpos[0]) / self.dt
-        reward = (-jnp.abs(x_velocity - params.target_velocity)
-                  - self.cfg.ctrl_cost * jnp.sum(jnp.square(action)))
+        reward = self.reward(x_velocity, action, params)
         obs = jnp.concatenate([ps.qpos[1:], ps.qvel])
         return EnvState(pipeline_state=ps, obs=obs), StepInfo(x_velocity=x_velocity, reward=reward)
+
+    def reward(self, x_velocity: jax.Array, action: jax.Array, params: EnvParams) -> jax.Array:
+        """-|v_x - v_target| - ctrl_cost ||a||^2, a the policy's action or the applied one."""
+        charged = action if self.cfg.ctrl_cost_on == "action" else action * self.action_scale(params)
+        return -jnp.abs(x_velocity - params.target_velocity) - self.cfg.ctrl_cost * jnp.sum(jnp.square(charged))
 
     def _physics(self, ps, ctrl):
         if self.cfg.solver_loops == "mjx":

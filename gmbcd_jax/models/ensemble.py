@@ -13,19 +13,27 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from gmbcd_jax.validation import check_number
+from gmbcd_jax.validation import ConfigError, check_number
 
 LOG_2PI = jnp.log(2.0 * jnp.pi)
+PUBLIC_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)  # per Dense layer, public code (MBPO)
 
 
 @dataclasses.dataclass(frozen=True)
 class EnsembleConfig:
-    """Static sizes of one ensemble (thesis Appendix B: N = 5, 4 x 200, lr 1e-3)."""
+    """Static sizes of one ensemble (thesis Appendix B: N = 5, 4 x 200, lr 1e-3).
+
+    weight_decay: L2 decay d of each Dense layer's kernel (d/2 ||W||^2 added to the loss), input
+      layer first, one value per hidden layer and the output layer; empty: none. None: the public
+      code's (MBPO's) 2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4 for 4 hidden layers (2.5e-5 up to 1e-4
+      evenly spread for other depths), times out_dim / 2: its NLL averages over the output
+      dimensions where eq. 5 here sums half of them, so the decay keeps its weight against the data.
+    """
     obs_dim: int = 17
     act_dim: int = 6
     n_members: int = 5
     hidden: Sequence[int] = (200, 200, 200, 200)
-    weight_decay: float = 0.0
+    weight_decay: Sequence[float] | None = None
 
     @property
     def in_dim(self) -> int:
@@ -35,11 +43,25 @@ class EnsembleConfig:
     def out_dim(self) -> int:
         return self.obs_dim + 1
 
+    @property
+    def layer_decays(self) -> tuple[float, ...]:
+        if self.weight_decay is not None:
+            return tuple(self.weight_decay)
+        n, lo, hi = len(self.hidden) + 1, PUBLIC_DECAYS[0], PUBLIC_DECAYS[-1]
+        public = PUBLIC_DECAYS if n == len(PUBLIC_DECAYS) else [lo + (hi - lo) * i / max(n - 1, 1)
+                                                                 for i in range(n)]
+        return tuple(d * self.out_dim / 2 for d in public)
+
     def validate(self, where: str = "model.") -> None:
         check_number(f"{where}n_members", self.n_members, lo=2, integer=True)
         for i, h in enumerate(self.hidden):
             check_number(f"{where}hidden[{i}]", h, lo=1, integer=True)
-        check_number(f"{where}weight_decay", self.weight_decay, lo=0)
+        if self.weight_decay and len(self.weight_decay) != len(self.hidden) + 1:
+            raise ConfigError(f"{where}weight_decay", list(self.weight_decay),
+                              f"needs one value per Dense layer ({len(self.hidden) + 1} for "
+                              f"hidden={list(self.hidden)}), or none")
+        for i, d in enumerate(self.weight_decay or ()):
+            check_number(f"{where}weight_decay[{i}]", d, lo=0)
 
 
 class GaussianMLP(nn.Module):

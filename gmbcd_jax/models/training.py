@@ -110,19 +110,25 @@ def all_valid(buf: RingBuffer) -> tuple[Transition, jax.Array]:
 
 
 def ensemble_loss(ens_cfg: EnsembleConfig, fit_cfg: FitConfig, params, normalizer, x, y, w):
-    """Training loss of all members and each member's mean NLL.
+    """Training loss of all members and each member's mean NLL (weight decay is the optimiser's).
 
     x [N, B, in], y [N, B, out], w [B] row weights (0 = padding). Loss = sum over members of the
-    weighted mean Gaussian NLL (eq. 5) + logvar_penalty * (sum max_logvar - sum min_logvar)
-    + weight_decay / 2 * sum of squared kernel weights."""
+    weighted mean Gaussian NLL (eq. 5) + logvar_penalty * (sum max_logvar - sum min_logvar)."""
     mean, logvar = member_apply_each(ens_cfg, params, normalizer, x)
     nll = (gaussian_nll(mean, logvar, y) * w).sum(-1) / jnp.maximum(w.sum(), 1.0)
     p = params["params"]
     loss = nll.sum() + fit_cfg.logvar_penalty * (p["max_logvar"].sum() - p["min_logvar"].sum())
-    if ens_cfg.weight_decay:
-        kernels = [v["kernel"] for k, v in p.items() if k.startswith("Dense")]
-        loss = loss + 0.5 * ens_cfg.weight_decay * sum((k ** 2).sum() for k in kernels)
     return loss, nll
+
+
+def fit_optimizer(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> optax.GradientTransformation:
+    """Adam on the loss plus each Dense layer's L2 decay: d/2 ||kernel||^2 (biases undecayed)."""
+    def only(layer):
+        return lambda params: jax.tree_util.tree_map_with_path(
+            lambda path, _: path[-2:] == (jax.tree_util.DictKey(f"Dense_{layer}"),
+                                          jax.tree_util.DictKey("kernel")), params)
+    decays = [optax.add_decayed_weights(d, mask=only(i)) for i, d in enumerate(ens_cfg.layer_decays) if d]
+    return optax.chain(*decays, optax.adam(fit_cfg.lr))
 
 
 def _select(pred, new, old):
@@ -148,7 +154,7 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
     the normaliser on the training rows; with fewer than 2 valid rows, returns state unchanged."""
     ens_cfg.validate()
     fit_cfg.validate()
-    opt = optax.adam(fit_cfg.lr)
+    opt = fit_optimizer(ens_cfg, fit_cfg)
     n_mem, bs = ens_cfg.n_members, fit_cfg.batch_size
     grad_fn = jax.value_and_grad(
         lambda p, nz, x, y, w: ensemble_loss(ens_cfg, fit_cfg, p, nz, x, y, w), has_aux=True)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -105,17 +106,28 @@ def m2ac_step(ens_cfg: EnsembleConfig, model: EnsembleState, obs: jax.Array, act
 
 
 def m2ac_rollout(ens_cfg: EnsembleConfig, m2ac_cfg: M2ACConfig, sac_cfg: SACConfig,
-                 model: EnsembleState, policy_params: list, data: RingBuffer, key: jax.Array):
+                 model: EnsembleState, policy_params: list, data: RingBuffer, key: jax.Array,
+                 horizon: jax.Array | None = None, any_run: Callable = lambda pred: pred):
     """Masked rollouts from B starts drawn from the valid part of `data` (count > 0).
 
-    Returns (Transition with m2ac_cfg.n_rows rows, metrics): metrics are the mean u over all
-    samples, the mean u over kept samples and the mean (penalised) reward of the kept samples.
+    horizon (traced, 1 .. m2ac_cfg.horizon; default the latter): the steps taken. The output keeps
+    its static shape: rows of the steps past it are zeros after the valid ones. A step is computed
+    only where any_run(step < horizon) holds (a batch's trainer passes its any-run reduction, so
+    that the step is skipped unless some run of the batch takes it).
+
+    Returns (Transition with m2ac_cfg.n_rows rows, metrics): metrics are n_valid (the valid rows, a
+    prefix), the mean u over all samples of the steps taken, the mean u over kept samples and the
+    mean (penalised) reward of the kept samples.
     """
-    b, n, d = m2ac_cfg.n_starts, ens_cfg.n_members, ens_cfg.out_dim
+    b, n, d, h_max = m2ac_cfg.n_starts, ens_cfg.n_members, ens_cfg.out_dim, m2ac_cfg.horizon
     counts = m2ac_cfg.keep_counts
+    horizon = jnp.int32(h_max) if horizon is None else jnp.clip(horizon, 1, h_max).astype(jnp.int32)
     k_start, k_steps = jax.random.split(key)
     starts = buffer_sample(data, k_start, b).obs
     model = jax.tree.map(lambda x: x.astype(MODEL_DTYPES[m2ac_cfg.model_dtype]), model)
+    zero_rows = jax.tree.map(lambda x: jnp.zeros((counts[0],) + x.shape[1:], x.dtype),
+                             Transition(obs=starts, action=jnp.zeros((b, ens_cfg.act_dim)),
+                                        reward=jnp.zeros(b), next_obs=starts))
 
     def step(obs, k):
         k_act, k_member, k_noise = jax.random.split(k, 3)
@@ -126,11 +138,25 @@ def m2ac_rollout(ens_cfg: EnsembleConfig, m2ac_cfg: M2ACConfig, sac_cfg: SACConf
                                               counts[0], m2ac_cfg.penalty)
         return next_obs, (kept, u_kept, u.mean())
 
-    step_keys = jax.random.split(k_steps, m2ac_cfg.horizon)
-    _, (kept, u_kept, u_mean) = jax.lax.scan(step, starts, step_keys)
+    def skip(obs, k):
+        return obs, (zero_rows, jnp.zeros(counts[0], obs.dtype), jnp.zeros((), obs.dtype))
+
+    def maybe_step(obs, hk):
+        h, k = hk
+        return jax.lax.cond(any_run(h < horizon), step, skip, obs, k)
+
+    steps = jnp.arange(h_max)
+    _, (kept, u_kept, u_mean) = jax.lax.scan(maybe_step, starts, (steps, jax.random.split(k_steps, h_max)))
+    taken = steps < horizon
+    kept, u_kept = jax.tree.map(lambda x: jnp.where(taken.reshape((-1,) + (1,) * (x.ndim - 1)), x, 0),
+                                (kept, u_kept))
     kept, u_kept = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), (kept, u_kept))
+    row_step = np.concatenate([np.full(c, h) for h, c in enumerate(counts)])
     if len(set(counts)) > 1:  # step h keeps the first counts[h] of its counts[0] lowest-u samples
         rows = np.concatenate([h * counts[0] + np.arange(c) for h, c in enumerate(counts)])
         kept, u_kept = jax.tree.map(lambda x: x[rows], (kept, u_kept))
-    return kept, {"u_mean": u_mean.mean(), "u_kept_mean": u_kept.mean(),
-                  "reward_mean": kept.reward.mean()}
+    n_valid = jnp.asarray(np.cumsum(counts), jnp.int32)[horizon - 1]
+    valid = jnp.asarray(row_step) < horizon
+    per_row = lambda x: jnp.sum(jnp.where(valid, x, 0)) / n_valid
+    return kept, {"n_valid": n_valid, "u_mean": jnp.sum(jnp.where(taken, u_mean, 0)) / horizon,
+                  "u_kept_mean": per_row(u_kept), "reward_mean": per_row(kept.reward)}

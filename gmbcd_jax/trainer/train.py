@@ -49,6 +49,10 @@ class TrainParams:
     eta_values: jax.Array
     rollout_start: jax.Array
     real_ratio: jax.Array
+    learning_starts: jax.Array
+    random_steps: jax.Array
+    horizon_ramp: jax.Array  # [2] context samples: M2AC horizon 1 at the first, H from the second
+    sac_every: jax.Array     # SAC's own period in env steps (with schedule.sac_every > 0)
 
 
 @struct.dataclass
@@ -64,7 +68,7 @@ class EventLog:
 
 # Per-episode sums (reset at every episode start), by name and dtype; EpisodeMetrics averages them.
 ACCUM = {**dict.fromkeys(("ret", "abs_vel_err", "max_W", "holdout_nll", "holdout_nll_cusum", "u_mean",
-                          "sim_reward", "q_loss", "policy_loss", "alpha", "entropy"), jnp.float32),
+                          "sim_reward", "horizon", "q_loss", "policy_loss", "alpha", "entropy"), jnp.float32),
          **dict.fromkeys(("n_fits", "fit_epochs", "fit_epochs_cusum", "n_rollouts", "n_sac_updates",
                           "n_sac_calls", "nonfinite"), jnp.int32)}
 
@@ -112,6 +116,7 @@ class EpisodeMetrics:
     n_rollouts: jax.Array
     u_mean: jax.Array
     sim_reward: jax.Array
+    horizon: jax.Array         # mean M2AC horizon of the episode's rollouts
     n_sac_updates: jax.Array
     q_loss: jax.Array
     policy_loss: jax.Array
@@ -132,6 +137,14 @@ class Trainer(NamedTuple):
 def schedule_value(bounds: jax.Array, values: jax.Array, n: jax.Array) -> jax.Array:
     """values[i] for the first i with n < bounds[i] (the last value beyond every bound)."""
     return values[jnp.sum(n >= bounds)]
+
+
+def rollout_horizon(ramp: jax.Array, h_max: int, n: jax.Array) -> jax.Array:
+    """M2AC horizon after n context samples: 1 up to h_max linearly over [ramp[0], ramp[1]]
+    (floored, as the public code's set_rollout_length); h_max throughout when ramp[1] == 0."""
+    frac = (n - ramp[0]) / jnp.maximum(ramp[1] - ramp[0], 1)
+    h = jnp.clip(jnp.floor(1 + frac * (h_max - 1)), 1, h_max).astype(jnp.int32)
+    return jnp.where(ramp[1] == 0, h_max, h)
 
 
 def _select(pred, new, old):
@@ -163,7 +176,10 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
             f_values=jnp.asarray(sched.f_values, jnp.int32),
             eta_bounds=jnp.asarray(sched.eta_bounds, jnp.int32).reshape(-1),
             eta_values=jnp.asarray(sched.eta_values, jnp.float32),
-            rollout_start=jnp.int32(sched.rollout_start), real_ratio=jnp.float32(sched.real_ratio))
+            rollout_start=jnp.int32(sched.rollout_start), real_ratio=jnp.float32(sched.real_ratio),
+            learning_starts=jnp.int32(sched.learning_starts), random_steps=jnp.int32(sched.random_steps),
+            horizon_ramp=jnp.asarray(sched.horizon_ramp, jnp.int32),
+            sac_every=jnp.int32(max(sched.sac_every, 1)))
 
     def init(key: jax.Array, scenario: Scenario) -> RunState:
         del scenario  # the state's shapes do not depend on it
@@ -183,72 +199,91 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
             events=EventLog(zi, zi, zi, zi.astype(bool), zi.astype(bool), jnp.int32(0)),
             acc=accum_zeros(), totals={k: jnp.int32(0) for k in ("fits", "rollouts", "sac_updates")})
 
-    # ---- the model player and the policy player, every F steps ---------------------------------
+    # ---- the model player and the policy player ------------------------------------------------
 
-    def train_period(rs: RunState, p: TrainParams, due: jax.Array) -> RunState:
+    def model_period(rs: RunState, p: TrainParams, due: jax.Array) -> RunState:
+        """The model player's best response, then M2AC rollouts into D_sim (once started)."""
         lib, acc = rs.lib, rs.acc
         slot = live_slot(lib)
-        k_fit, k_fit_c, k_roll, k_sac = jax.random.split(jax.random.fold_in(rs.key, 7), 4)
+        k_fit, k_fit_c, k_roll = jax.random.split(jax.random.fold_in(rs.key, 7), 3)
         n = slot.steps
-        f = schedule_value(p.f_bounds, p.f_values, n)
-        eta = schedule_value(p.eta_bounds, p.eta_values, n)
-        rollout_model, cusum_model, sim = slot.rollout_model, slot.cusum_model, rs.sim
         started = n >= p.rollout_start
-        faults = jnp.int32(0)
-        if cfg.uses_models:
-            data_all, mask_all = all_valid(slot.data)
-            if cfg.shared_model:  # MBCD: one model on all of D_z plays both roles
-                rollout_model, info = fit(k_fit, slot.cusum_model, data_all, mask_all & due)
-                cusum_model, info_c = rollout_model, info
-            else:  # the model player's best response on D_sub; the CUSUM model on all of D_z
-                data_sub, mask_sub = d_sub(slot.data, sched.d_sub_size)
-                rollout_model, info = fit(k_fit, slot.rollout_model, data_sub, mask_sub & due)
-                info_c = info
-                if cfg.uses_detection:
-                    cusum_model, info_c = fit(k_fit_c, slot.cusum_model, data_all, mask_all & due)
-            def diverged(i):  # the fit keeps its best (finite) parameters: look at what it trained
-                return (i.epochs > 0) & ~(jnp.isfinite(i.train_nll).all() & jnp.isfinite(i.holdout_nll).all())
-            faults |= jnp.where(diverged(info) | diverged(info_c), FAULT_BITS["model"], 0)
+        data_all, mask_all = all_valid(slot.data)
+        if cfg.shared_model:  # MBCD: one model on all of D_z plays both roles
+            rollout_model, info = fit(k_fit, slot.cusum_model, data_all, mask_all & due)
+            cusum_model, info_c = rollout_model, info
+        else:  # the model player's best response on D_sub; the CUSUM model on all of D_z
+            data_sub, mask_sub = d_sub(slot.data, sched.d_sub_size)
+            rollout_model, info = fit(k_fit, slot.rollout_model, data_sub, mask_sub & due)
+            cusum_model, info_c = slot.cusum_model, info
+            if cfg.uses_detection:
+                cusum_model, info_c = fit(k_fit_c, slot.cusum_model, data_all, mask_all & due)
 
-            def rollout(carry):
-                sim, _ = carry
-                k_gen, k_sub = jax.random.split(k_roll)
-                kept, m = m2ac_rollout(ens_cfg, cfg.m2ac, sac_cfg, rollout_model,
-                                       slot.agent.policy_params, slot.data, k_gen)
-                if cfg.m2ac.n_rows > sched.sim_capacity:  # a uniform subset keeps every step h
-                    pick = jax.random.permutation(k_sub, cfg.m2ac.n_rows)[:sched.sim_capacity]
-                    kept = jax.tree.map(lambda x: x[pick], kept)
-                return buffer_add_batch(sim, kept), jnp.stack([m["u_mean"], m["reward_mean"]])
+        def diverged(i):  # the fit keeps its best (finite) parameters: look at what it trained
+            return (i.epochs > 0) & ~(jnp.isfinite(i.train_nll).all() & jnp.isfinite(i.holdout_nll).all())
+        faults = jnp.where(diverged(info) | diverged(info_c), FAULT_BITS["model"], 0)
+        horizon = rollout_horizon(p.horizon_ramp, cfg.m2ac.horizon, n)
 
-            sim, roll_m = cond_any(due & started, rollout, (sim, jnp.zeros(2)))
-            faults |= jnp.where(jnp.isfinite(roll_m).all(), 0, FAULT_BITS["rollouts"])
-            acc = accum_add(acc, fit_epochs=info.epochs, holdout_nll=info.holdout_nll.mean(),
-                            fit_epochs_cusum=info_c.epochs, holdout_nll_cusum=info_c.holdout_nll.mean(),
-                            n_rollouts=started.astype(jnp.int32), u_mean=roll_m[0], sim_reward=roll_m[1])
-            use_sim = started & (sim.count > 0)
-        else:
-            use_sim = jnp.bool_(False)
+        def rollout(carry):
+            sim, _ = carry
+            k_gen, k_sub = jax.random.split(k_roll)
+            kept, m = m2ac_rollout(ens_cfg, cfg.m2ac, sac_cfg, rollout_model,
+                                   slot.agent.policy_params, slot.data, k_gen, horizon, any_run)
+            n_rows = m["n_valid"]
+            if cfg.m2ac.n_rows > sched.sim_capacity:  # a uniform subset of the valid rows
+                u = jax.random.uniform(k_sub, (cfg.m2ac.n_rows,))
+                pick = jnp.argsort(jnp.where(jnp.arange(cfg.m2ac.n_rows) < n_rows, u, 2.0))
+                kept = jax.tree.map(lambda x: x[pick[:sched.sim_capacity]], kept)
+                n_rows = jnp.minimum(n_rows, sched.sim_capacity)
+            return (buffer_add_batch(sim, kept, n_rows),
+                    jnp.stack([m["u_mean"], m["reward_mean"], horizon.astype(jnp.float32)]))
 
-        n_updates = jnp.where(due, jnp.round(eta * f).astype(jnp.int32), 0)
+        sim, roll_m = cond_any(due & started, rollout, (rs.sim, jnp.zeros(3)))
+        faults |= jnp.where(jnp.isfinite(roll_m).all(), 0, FAULT_BITS["rollouts"])
+        acc = accum_add(acc, n_fits=jnp.int32(1), fit_epochs=info.epochs,
+                        holdout_nll=info.holdout_nll.mean(), fit_epochs_cusum=info_c.epochs,
+                        holdout_nll_cusum=info_c.holdout_nll.mean(), n_rollouts=started.astype(jnp.int32),
+                        u_mean=roll_m[0], sim_reward=roll_m[1], horizon=roll_m[2])
+        acc["nonfinite"] = acc["nonfinite"] | faults
+        totals = {**rs.totals, "fits": rs.totals["fits"] + 1,
+                  "rollouts": rs.totals["rollouts"] + started}
+        lib = set_live_fields(lib, rollout_model=rollout_model, cusum_model=cusum_model)
+        return rs.replace(lib=lib, sim=sim, acc=acc, totals=totals)
+
+    def policy_period(rs: RunState, p: TrainParams, due: jax.Array, period: jax.Array) -> RunState:
+        """eta * period SAC steps, once the live context holds learning_starts samples: on D_sim
+        (plus real_ratio of real data) once rollouts run, on real data before."""
+        lib, acc = rs.lib, rs.acc
+        slot = live_slot(lib)
+        n = slot.steps
+        eta = schedule_value(p.eta_bounds, p.eta_values, n)
+        n_updates = jnp.where(due & (n >= p.learning_starts), jnp.round(eta * period).astype(jnp.int32), 0)
+        use_sim = (n >= p.rollout_start) & (rs.sim.count > 0) if cfg.uses_models else jnp.bool_(False)
         real_share = jnp.where(use_sim, p.real_ratio, 1.0)
 
         def sample_batch(k):
             if not cfg.uses_models:
                 return buffer_sample(slot.data, k, sac_cfg.batch_size)
-            return buffer_sample_mixed(slot.data, sim, k, sac_cfg.batch_size, real_share)
+            return buffer_sample_mixed(slot.data, rs.sim, k, sac_cfg.batch_size, real_share)
 
+        k_sac = jax.random.fold_in(rs.key, 11)
         agent, sac_m = sac_train(sac_cfg, slot.agent, k_sac, n_updates, sample_batch)
-        faults |= jnp.where(jnp.isfinite(jnp.stack(list(sac_m.values()))).all(), 0, FAULT_BITS["sac"])
-        acc = accum_add(acc, n_fits=jnp.int32(cfg.uses_models), n_sac_updates=n_updates,
-                        n_sac_calls=(n_updates > 0).astype(jnp.int32), q_loss=sac_m["q_loss"],
-                        policy_loss=sac_m["policy_loss"], alpha=sac_m["alpha"], entropy=sac_m["entropy"])
-        acc["nonfinite"] = acc["nonfinite"] | faults
-        totals = {"fits": rs.totals["fits"] + cfg.uses_models,
-                  "rollouts": rs.totals["rollouts"] + (cfg.uses_models & started),
-                  "sac_updates": rs.totals["sac_updates"] + n_updates}
-        lib = set_live_fields(lib, rollout_model=rollout_model, cusum_model=cusum_model, agent=agent,
-                              since_train=jnp.int32(0))  # D_z is read, never written, here
-        return rs.replace(lib=lib, sim=sim, acc=acc, totals=totals)
+        fault = jnp.where(jnp.isfinite(jnp.stack(list(sac_m.values()))).all(), 0, FAULT_BITS["sac"])
+        acc = accum_add(acc, n_sac_updates=n_updates, n_sac_calls=(n_updates > 0).astype(jnp.int32),
+                        q_loss=sac_m["q_loss"], policy_loss=sac_m["policy_loss"], alpha=sac_m["alpha"],
+                        entropy=sac_m["entropy"])
+        acc["nonfinite"] = acc["nonfinite"] | fault
+        totals = {**rs.totals, "sac_updates": rs.totals["sac_updates"] + n_updates}
+        return rs.replace(lib=set_live_fields(lib, agent=agent), acc=acc, totals=totals)
+
+    def train_period(rs: RunState, p: TrainParams, due: jax.Array) -> RunState:
+        """Every F steps: the model player, then (unless SAC has its own period) the policy player."""
+        if cfg.uses_models:
+            rs = model_period(rs, p, due)
+        if not sched.sac_every:
+            f = schedule_value(p.f_bounds, p.f_values, live_slot(rs.lib).steps)
+            rs = policy_period(rs, p, due, f)
+        return rs.replace(lib=set_live_fields(rs.lib, since_train=jnp.int32(0)))  # D_z is never written here
 
     # ---- one real step --------------------------------------------------------------------------
 
@@ -257,7 +292,10 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
         lib = rs.lib
         policy = jax.tree.map(lambda x: x[lib.z], lib.slots.agent.policy_params)
         obs = rs.env_state.obs
-        action = select_action(sac_cfg, policy, obs, k_act)
+        k_act, k_random = jax.random.split(k_act)
+        action = jnp.where(rs.t < p.random_steps,
+                           jax.random.uniform(k_random, (act_dim,), minval=-1.0, maxval=1.0),
+                           select_action(sac_cfg, policy, obs, k_act))
         env_params, _ = params_at(p.scenario, rs.t)
         env_state, info = env.step(rs.env_state, action, env_params)
         tr = Transition(obs=obs, action=action, reward=info.reward, next_obs=env_state.obs)
@@ -289,8 +327,13 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
                         record=record, events=events, acc=acc)
         f = schedule_value(p.f_bounds, p.f_values, lib.slots.steps[lib.z])
         due = rs.t % f == 0 if sched.clock == "global" else lib.slots.since_train[lib.z] >= f
-        return jax.lax.cond(any_run(due), lambda r: _select(due, train_period(r, p, due), r),
-                            lambda r: r, rs)
+        rs = jax.lax.cond(any_run(due), lambda r: _select(due, train_period(r, p, due), r),
+                          lambda r: r, rs)
+        if sched.sac_every:  # SAC on its own period (global clock)
+            due = rs.t % p.sac_every == 0
+            rs = jax.lax.cond(any_run(due), lambda r: _select(due, policy_period(r, p, due, p.sac_every), r),
+                              lambda r: r, rs)
+        return rs
 
     # ---- episodes and chunks --------------------------------------------------------------------
 
@@ -315,7 +358,7 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
             holdout_nll=per("holdout_nll", "n_fits"), fit_epochs_cusum=per("fit_epochs_cusum", "n_fits"),
             holdout_nll_cusum=per("holdout_nll_cusum", "n_fits"),
             n_rollouts=a["n_rollouts"], u_mean=per("u_mean", "n_rollouts"),
-            sim_reward=per("sim_reward", "n_rollouts"),
+            sim_reward=per("sim_reward", "n_rollouts"), horizon=per("horizon", "n_rollouts"),
             n_sac_updates=a["n_sac_updates"], q_loss=per("q_loss", "n_sac_calls"),
             policy_loss=per("policy_loss", "n_sac_calls"), alpha=per("alpha", "n_sac_calls"),
             entropy=per("entropy", "n_sac_calls"), nonfinite=a["nonfinite"])
