@@ -141,7 +141,7 @@ def test_config_validation():
     CusumConfig().validate()
     for field, value in [("h", 0.0), ("delta", -1.0), ("new_mode", "sigma"), ("min_steps", 1.5),
                          ("disagreement_gate", 0.0), ("density_floor", -1e-8), ("n_drop", -1),
-                         ("full_library", "lru"), ("k_max", 1)]:
+                         ("full_library", "lru"), ("k_max", 1), ("new_shift", "reward")]:
         with pytest.raises(ConfigError) as err:
             CusumConfig(**{field: value}).validate("cusum.")
         assert err.value.field == f"cusum.{field}"
@@ -158,16 +158,29 @@ def _np_floored(log_p, floor=1e-8):
     return np.log(np.exp(log_p) + floor)
 
 
-@pytest.mark.parametrize("new_mode", ["std", "var"])
-def test_context_log_likelihoods_match_numpy(new_mode):
+def _np_new(y, mu, var, delta=2.0, new_mode="std", new_shift="per_block"):
+    """log p_new: per hypothesis, the Gaussian centred delta * scale from Y on the outputs it shifts
+    (joint: all; per_block: s' - s, r, both) and the live one on the others; mixed uniformly."""
+    scale = np.sqrt(var) if new_mode == "std" else var
+    per_dim = lambda d: -0.5 * (d ** 2 / var + np.log(var) + np.log(2 * np.pi))
+    shifted, live = per_dim(delta * scale), per_dim(y - mu)
+    reward, every = np.arange(len(y)) == len(y) - 1, np.ones(len(y), bool)
+    masks = [every] if new_shift == "joint" else [~reward, reward, every]
+    return np.logaddexp.reduce([np.where(m, shifted, live).sum() for m in masks]) - np.log(len(masks))
+
+
+@pytest.mark.parametrize("new_mode,new_shift", [("std", "joint"), ("var", "joint"), ("std", "per_block"),
+                                                ("var", "per_block")])
+def test_context_log_likelihoods_match_numpy(new_mode, new_shift):
     """The public MBCD code's statistic: combined Gaussian with 1e-6 added to its variance, the
-    "new" Gaussian centred delta * scale from Y, both as log(p + 1e-8); the gate's disagreement is
-    the norm of the member means' standard deviations."""
+    "new" Gaussian centred delta * scale from Y (on every output, or per block mixed with the live
+    model's), both as log(p + 1e-8); the gate's disagreement is the norm of the member means'
+    standard deviations."""
     k_max, z, delta = 3, 1, 2.0
     ens = [random_ensemble(10 + k) for k in range(k_max)]
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *ens)
     tr = stream_from(constant_ensemble(0, 0.3), 4, 6)
-    params = CusumConfig(delta=delta, new_mode=new_mode).params()
+    params = CusumConfig(delta=delta, new_mode=new_mode, new_shift=new_shift).params()
     lk, ln, dis = jax.jit(jax.vmap(
         lambda o, a, r, n: context_log_likelihoods(TINY, stacked, o, a, r, n, z, params)))(
         tr.obs, tr.action, tr.reward, tr.next_obs)
@@ -181,8 +194,7 @@ def test_context_log_likelihoods_match_numpy(new_mode):
             var = var + 1e-6
             np.testing.assert_allclose(lk[i, k], _np_floored(_np_logn(y, mu, var)), rtol=1e-4, atol=1e-4)
             if k == z:
-                scale = np.sqrt(var) if new_mode == "std" else var
-                ref_new = _np_floored(_np_logn(y, y + delta * scale, var))
+                ref_new = _np_floored(_np_new(y, mu, var, delta, new_mode, new_shift))
                 np.testing.assert_allclose(ln[i], ref_new, rtol=1e-4, atol=1e-4)
                 np.testing.assert_allclose(dis[i], np.linalg.norm(means.std(0)), rtol=1e-4, atol=1e-7)
 
@@ -340,8 +352,7 @@ def test_density_floor_bounds_each_step_and_sets_the_delay():
     for i in range(12):
         y = np.concatenate([np.asarray(stream.next_obs[i] - stream.obs[i], np.float64),
                             [float(stream.reward[i])]])
-        W = max(0.0, W + _np_floored(_np_logn(y, y + 2.0 * np.sqrt(var), var))
-                - _np_floored(_np_logn(y, mu, var)))
+        W = max(0.0, W + _np_floored(_np_new(y, mu, var)) - _np_floored(_np_logn(y, mu, var)))
         if W > 30.0:
             fire = i
             break

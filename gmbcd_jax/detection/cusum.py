@@ -25,6 +25,7 @@ from gmbcd_jax.models.ensemble import (EnsembleConfig, EnsembleState, combine, e
 from gmbcd_jax.validation import check_choice, check_number
 
 NEW_MODES = ("std", "var")
+NEW_SHIFTS = ("joint", "per_block")
 FULL_LIBRARY_MODES = ("stay", "recycle_lru")
 VAR_EPS = 1e-6  # added to the combined variance (public code)
 
@@ -39,6 +40,7 @@ class CusumParams:
     density_floor: jax.Array      # every likelihood is log(p + density_floor); 0 = none
     n_drop: jax.Array             # transitions removed from the old context's dataset on a switch
     new_mode: str = struct.field(pytree_node=False, default="std")
+    new_shift: str = struct.field(pytree_node=False, default="per_block")
     full_library: str = struct.field(pytree_node=False, default="stay")
 
 
@@ -49,6 +51,12 @@ class CusumConfig:
     new_mode: the "new" hypothesis is the live model's Gaussian centred delta * scale away from the
       observation (eqs. 16-17), scale = the standard deviation for "std" (public code) or
       diag(Sigma) for "var" (thesis eq. 16 as written).
+    new_shift: which outputs that shift moves. "joint" (public code): all of Y = (s' - s, r) at
+      once, so its log-ratio to the live model is (sum_d z_d^2 - D delta^2) / 2 and a change of the
+      reward alone (1 of D = 18 outputs) only counts beyond about 7.4 predicted stds. "per_block":
+      a uniform mixture of three hypotheses, the dynamics block s' - s shifted, the reward r
+      shifted, or both, the unshifted outputs under the live model; a reward change then counts
+      beyond delta stds (issue 28: on the quick preset, a 1.5 -> 3.0 m/s jump is 5-10 stds).
     disagreement_gate: W moves only while the L2 norm over output dims of the live CUSUM
       ensemble's member-mean standard deviations is below it (public code's max_std).
     density_floor: added to every likelihood before the log (public code: 1e-8), which bounds
@@ -61,6 +69,7 @@ class CusumConfig:
     h: float = 100.0
     delta: float = 2.0
     new_mode: str = "std"
+    new_shift: str = "per_block"
     min_steps: int = 5000
     disagreement_gate: float = 0.5
     density_floor: float = 1e-8
@@ -73,6 +82,7 @@ class CusumConfig:
         check_number(f"{where}h", self.h, lo=0, lo_open=True)
         check_number(f"{where}delta", self.delta, lo=0, lo_open=True)
         check_choice(f"{where}new_mode", self.new_mode, NEW_MODES)
+        check_choice(f"{where}new_shift", self.new_shift, NEW_SHIFTS)
         check_number(f"{where}min_steps", self.min_steps, lo=0, integer=True)
         check_number(f"{where}disagreement_gate", self.disagreement_gate, lo=0, lo_open=True)
         check_number(f"{where}density_floor", self.density_floor, lo=0)
@@ -87,7 +97,8 @@ class CusumConfig:
                            disagreement_gate=jnp.float32(self.disagreement_gate),
                            density_floor=jnp.float32(self.density_floor),
                            n_drop=jnp.int32(self.n_drop),
-                           new_mode=self.new_mode, full_library=self.full_library)
+                           new_mode=self.new_mode, new_shift=self.new_shift,
+                           full_library=self.full_library)
 
 
 def new_hypothesis_log_prob(y, var, delta, new_mode: str) -> jax.Array:
@@ -95,6 +106,21 @@ def new_hypothesis_log_prob(y, var, delta, new_mode: str) -> jax.Array:
     for new_mode "std", var for "var"; it depends on y only through its shape."""
     scale = jnp.sqrt(var) if new_mode == "std" else var
     return gaussian_log_prob(y, y + delta * scale, var)
+
+
+def shifted_blocks(new_shift: str, out_dim: int) -> jax.Array:
+    """[n, out_dim] bool: the outputs each "new" hypothesis shifts ("joint": all; "per_block": the
+    dynamics block s' - s, the reward r, or both)."""
+    reward, every = jnp.arange(out_dim) == out_dim - 1, jnp.ones(out_dim, bool)
+    return every[None] if new_shift == "joint" else jnp.stack([~reward, reward, every])
+
+
+def new_log_likelihood(live, new, new_shift: str) -> jax.Array:
+    """Unfloored log p_new from per-output log densities [..., D] under the live model and under the
+    shifted Gaussian: the uniform mixture over the hypotheses of shifted_blocks."""
+    blocks = shifted_blocks(new_shift, live.shape[-1])
+    lp = jnp.where(blocks, new[..., None, :], live[..., None, :]).sum(-1)
+    return jax.nn.logsumexp(lp, axis=-1) - jnp.log(blocks.shape[0])
 
 
 def floored(log_p, density_floor) -> jax.Array:
@@ -107,6 +133,23 @@ def ensemble_disagreement(member_means) -> jax.Array:
     return jnp.linalg.norm(jnp.std(member_means, axis=0), axis=-1)
 
 
+def output_log_probs(ens_cfg: EnsembleConfig, cusum_models: EnsembleState, obs, act, reward, next_obs,
+                     z, params: CusumParams):
+    """Unfloored log densities of Y given X per output dimension of Y = (s' - s, r).
+
+    cusum_models has a leading K_max axis. Returns (known [K_max, ..., D], new [..., D],
+    disagreement): each slot's combined Gaussian, the "new" hypothesis built from live slot z, and
+    the live ensemble's disagreement at X.
+    """
+    y = model_targets(obs, reward, next_obs)
+    mean, var = jax.vmap(lambda m: ensemble_apply(ens_cfg, m, obs, act))(cusum_models)  # [K, N, ..., d]
+    mu, v = jax.vmap(combine)(mean, var)                                                # [K, ..., d]
+    v = v + VAR_EPS
+    known = gaussian_log_prob(y[..., None], mu[..., None], v[..., None])
+    new = new_hypothesis_log_prob(y[..., None], v[z][..., None], params.delta, params.new_mode)
+    return known, new, ensemble_disagreement(mean[z])
+
+
 def context_log_likelihoods(ens_cfg: EnsembleConfig, cusum_models: EnsembleState, obs, act, reward,
                             next_obs, z, params: CusumParams):
     """Log-likelihoods of Y given X under every library slot's CUSUM ensemble.
@@ -115,14 +158,9 @@ def context_log_likelihoods(ens_cfg: EnsembleConfig, cusum_models: EnsembleState
     the combined-Gaussian log-likelihood per slot, the "new" hypothesis built from live slot z (both
     floored), and the live ensemble's disagreement at X.
     """
-    y = model_targets(obs, reward, next_obs)
-    mean, var = jax.vmap(lambda m: ensemble_apply(ens_cfg, m, obs, act))(cusum_models)  # [K, N, ..., d]
-    mu, v = jax.vmap(combine)(mean, var)                                                # [K, ..., d]
-    v = v + VAR_EPS
-    loglik_known = floored(gaussian_log_prob(y, mu, v), params.density_floor)
-    loglik_new = floored(new_hypothesis_log_prob(y, v[z], params.delta, params.new_mode),
-                         params.density_floor)
-    return loglik_known, loglik_new, ensemble_disagreement(mean[z])
+    known, new, disagreement = output_log_probs(ens_cfg, cusum_models, obs, act, reward, next_obs, z, params)
+    return (floored(known.sum(-1), params.density_floor),
+            floored(new_log_likelihood(known[z], new, params.new_shift), params.density_floor), disagreement)
 
 
 def cusum_statistics(W, loglik_known, loglik_new, active, z, gate_open) -> jax.Array:
