@@ -11,20 +11,22 @@ from gmbcd_jax.trainer import runner
 from gmbcd_jax.trainer.train import schedule_value
 
 EP = 100  # tiny preset episode length
-# v_target jumps 1.5 -> 6.0 (a reward change far beyond the models' noise), then comes back.
+# v_target jumps 1.5 -> 3.0 (the thesis's abrupt_vel jump, a reward change only), then comes back;
+# the first 1000 steps after min_steps are a stationary stretch as long as the changed one.
 # These 32 x 32 models are too uncertain for the public code's gate and floor: their members'
 # spread is above 0.5 once the change moves the states, and their variance puts the "new"
-# Gaussian's density below 1e-8, so neither is used here (with them, W stays 0 on seeds 0-1).
-# h = 200: between changes max W stays below 25 on seeds 0-1, while the change and the recall
-# drive W past 200 within 10 steps.
-RECUR = [{"duration": 1500}, {"duration": 1000, "target_velocity": 6.0},
+# Gaussian's density below 1e-8, so neither is used here. With the per-block "new" hypothesis
+# (cusum.new_shift) and h = 100, seeds 0-1 detected the jump after 3 and 5 steps and recalled
+# context 0 after 5 and 4, while max W stayed below 20 in the stationary stretch.
+RECUR = [{"duration": 1700}, {"duration": 1000, "target_velocity": 3.0},
          {"duration": 1000, "target_velocity": 1.5}]
-DETECT = {"total_steps": 3500, "chunk_episodes": 5,
+JUMP, BACK, DELAY = 1700, 2700, 20  # change points and the detection delay allowed
+DETECT = {"total_steps": 3700, "chunk_episodes": 5,
           "model": {"hidden": [32, 32]}, "fit": {"max_epochs": 30},
           "m2ac": {"n_starts": 256},
           "sac": {"hidden": [64, 64], "batch_size": 64, "init_alpha": 0.1},
           "schedule": {"eta_values": [2.0]},
-          "cusum": {"min_steps": 700, "k_max": 3, "h": 200.0, "disagreement_gate": 1e6,
+          "cusum": {"min_steps": 700, "k_max": 3, "h": 100.0, "disagreement_gate": 1e6,
                     "density_floor": 0.0}}
 
 
@@ -43,16 +45,19 @@ def recur_run(tmp_path_factory):
 
 
 def test_game_mbcd_detects_the_change_and_recalls_context_0(recur_run):
+    """A target-velocity jump opens a new context within DELAY steps, the jump back recalls context
+    0 within DELAY steps, and the stationary stretch before (as long, gate open) raises no alarm."""
     cfg, res, out = recur_run
     events = _rows(out / "events.csv")
     for seed in ("0", "1"):
         ev = [e for e in events if e["seed"] == seed and e["full"] == "0"]
         assert ev, f"seed {seed}: no context switch"
         first = ev[0]
-        assert 1500 <= int(first["step"]) < 1700 and first["was_new"] == "1" and first["target"] == "1"
-        back = [e for e in ev if int(e["step"]) >= 2500]
+        assert JUMP <= int(first["step"]) < JUMP + DELAY and first["was_new"] == "1" and first["target"] == "1"
+        back = [e for e in ev if int(e["step"]) >= BACK]
         assert back and back[0]["target"] == "0" and back[0]["was_new"] == "0"
-        assert int(back[0]["step"]) < 2700
+        assert int(back[0]["step"]) < BACK + DELAY
+        assert [int(e["step"]) for e in ev] == [int(first["step"]), int(back[0]["step"])]  # no other
     assert np.asarray(res.state.lib.n_contexts).tolist() == [2, 2]
 
 
