@@ -18,10 +18,12 @@ $(STAMP): pyproject.toml constraints.txt
 
 install: $(STAMP)
 
-# The end-to-end trainer tests run in a process of their own (they hold the largest programs).
+# The end-to-end trainer tests (the largest programs) run in a second process beside the rest, one
+# per core; their log follows the first's, and either failing fails the target.
 test: $(STAMP)
-	JAX_PLATFORMS=cpu $(PY) -m pytest tests --ignore=tests/test_trainer.py
-	JAX_PLATFORMS=cpu $(PY) -m pytest tests/test_trainer.py
+	@JAX_PLATFORMS=cpu $(PY) -m pytest tests/test_trainer.py > .pytest_trainer.log 2>&1 & trainer=$$!; \
+	JAX_PLATFORMS=cpu $(PY) -m pytest tests --ignore=tests/test_trainer.py; rest=$$?; \
+	wait $$trainer; trained=$$?; cat .pytest_trainer.log; exit $$(( rest || trained ))
 
 experiment: $(STAMP)
 	$(PY) -m gmbcd_jax experiment $(NAME) $(ARGS)
@@ -33,4 +35,4 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.run $(if $(PRESET),--preset $(PRESET))
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) .pytest_cache .pytest_trainer.log
