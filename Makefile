@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 NAME ?= drift_leg
-# Optional study arguments: SEEDS=n ALGOS=a,b STEPS=n PRESET=thesis|quick OUT=dir FORCE=1
+# Optional study arguments: SEEDS=n or A:B (seeds A..B-1, beside those in OUT) ALGOS=a,b STEPS=n PRESET=thesis|quick OUT=dir FORCE=1
 ARGS := $(if $(SEEDS),--seeds $(SEEDS)) $(if $(ALGOS),--algos $(ALGOS)) $(if $(STEPS),--steps $(STEPS)) \
         $(if $(PRESET),--preset $(PRESET)) $(if $(OUT),--out $(OUT)) $(if $(FORCE),--force)
 

@@ -90,14 +90,15 @@ def first_difference(saved: Any, now: Any, where: str = "") -> str | None:
     return None if saved == now else where
 
 
-def check_same_run(path: str, now: Mapping[str, Any]) -> None:
-    """A resumed run must be the run saved in `path` (a JSON file): names the first differing field."""
+def check_same_run(path: str, now: Mapping[str, Any], doing: str = "--resume continues") -> None:
+    """A resumed run (or seeds added beside earlier ones: `doing`) must be the run saved in `path`
+    (a JSON file): names the first differing field."""
     with open(path) as f:
         saved = json.load(f)
     now = json.loads(json.dumps(now, default=str))
     where = first_difference(saved, now)
     if where is not None:
-        raise ConfigError(where, _at(now, where), f"--resume continues the run saved in {path}, "
+        raise ConfigError(where, _at(now, where), f"{doing} the run saved in {path}, "
                           f"which has {_at(saved, where)!r}: pass the same inputs, or --force to "
                           "start over")
 
@@ -109,7 +110,8 @@ def _at(doc: Any, where: str) -> Any:
 
 
 class _StrictLoader(yaml.SafeLoader):
-    """Safe YAML that refuses duplicate keys and reads 1e3 and 1.0e308 as numbers (YAML 1.2)."""
+    """Safe YAML that refuses duplicate keys, reads 1e3 and 1.0e308 as numbers and 3:5 as text
+    (YAML 1.2: no base-60 integers)."""
 
     def construct_mapping(self, node, deep=False):
         mapping = super().construct_mapping(node, deep)
@@ -124,6 +126,8 @@ class _StrictLoader(yaml.SafeLoader):
 _StrictLoader.add_implicit_resolver(
     "tag:yaml.org,2002:float", re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
     list("-+0123456789."))
+for _digit in "0123456789":
+    _StrictLoader.yaml_implicit_resolvers[_digit].insert(0, ("tag:yaml.org,2002:str", re.compile(r"^[0-9]+:[0-9]+$")))
 
 
 def read_yaml(path: os.PathLike | str) -> Any:
@@ -189,7 +193,7 @@ class Study:
     scenario_steps: int
     contexts: tuple | None
     algorithms: tuple
-    seeds: int
+    seeds: tuple            # seed_range's
     steps: int
     record: Mapping[str, int] | None = None   # {start, length, batch}: the Figure-4 window
     overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)  # per preset
@@ -294,8 +298,7 @@ def _study(path: pathlib.Path, doc: Any) -> Study:
         contexts = None
     algorithms = doc.get("algorithms", ["game_mbcd", "mbcd", "pal"])
     check_algorithms(at + "algorithms", algorithms)
-    seeds = doc.get("seeds", 5)
-    check_number(at + "seeds", seeds, lo=1, hi=MAX_SEEDS, integer=True)
+    seeds = seed_range(at + "seeds", doc.get("seeds", 5))
     return Study(name=name, scenario=scenario, scenario_steps=scenario_steps, contexts=contexts,
                  algorithms=tuple(algorithms), seeds=seeds, steps=steps,
                  record=_record(at + "record", doc.get("record"), steps),
@@ -345,11 +348,31 @@ def _overrides(field: str, overrides: Any) -> dict:
     return dict(overrides)
 
 
+def seed_range(field: str, value: Any) -> tuple[int, ...]:
+    """The seeds that a count n (seeds 0..n-1) or a range "A:B" (seeds A..B-1) names."""
+    if isinstance(value, str) and value.strip().isdigit():  # the command line gives text
+        value = int(value)
+    text = value.strip() if isinstance(value, str) else None
+    if text and re.fullmatch(r"[0-9]+:[0-9]+", text):
+        a, b = (int(x) for x in text.split(":"))
+        if a < b <= INT32_MAX and b - a <= MAX_SEEDS:
+            return tuple(range(a, b))
+    elif isinstance(value, int) and not isinstance(value, bool) and 1 <= value <= MAX_SEEDS:
+        return tuple(range(value))
+    raise ConfigError(field, value, f"must be an integer count in [1, {MAX_SEEDS}] or a range A:B "
+                      f"of seeds A..B-1 (A < B <= {INT32_MAX}, at most {MAX_SEEDS} seeds)")
+
+
+def seed_text(seeds: Sequence[int]) -> str:
+    """A contiguous run of seeds as the range "A:B" that names it."""
+    return f"{seeds[0]}:{seeds[-1] + 1}"
+
+
 def check_run_args(seeds: Any = None, algorithms: Sequence[str] | None = None, steps: Any = None,
                    preset: str | None = None) -> None:
     """The command line's --seeds, --algos, --steps and --preset (None: the study's, or default)."""
     if seeds is not None:
-        check_number("--seeds", seeds, lo=1, hi=MAX_SEEDS, integer=True)
+        seed_range("--seeds", seeds)
     if steps is not None:
         check_number("--steps", steps, lo=1, hi=INT32_MAX, integer=True)
     if preset is not None:

@@ -29,6 +29,7 @@ CASES = [
     ("seeds_zero", CTX + "seeds: 0\n", ["bad.yaml"], ["seeds=0", "[1, 1024]"]),
     ("seeds_string", CTX + "seeds: five\n", ["bad.yaml"], ["seeds='five'", "integer"]),
     ("seeds_1e3", CTX + "seeds: 1e3\n", ["bad.yaml"], ["seeds=1000.0", "[1, 1024]"]),
+    ("seeds_range_empty", CTX + "seeds: 4:4\n", ["bad.yaml"], ["seeds='4:4'", "range A:B", "A < B"]),
     ("duplicate_key", CTX + "seeds: 1\nseeds: 2\n", ["bad.yaml"], ["NAME='bad.yaml'", "line 3: duplicate key 'seeds'"]),
     ("scenario_and_contexts", "scenario: drift_leg\n" + CTX, ["bad.yaml"], ["scenario='drift_leg'", "not both"]),
     ("no_scenario", "seeds: 2\n", ["bad.yaml"], ["scenario=None", "is required"]),
@@ -66,6 +67,8 @@ CASES = [
     ("steps_text", None, ["drift_leg", "--steps", "many"], ["--steps", "'many'"]),
     ("seeds_huge", None, ["drift_leg", "--seeds", "100000000"], ["--seeds=100000000", "[1, 1024]"]),
     ("seeds_flag_fraction", None, ["drift_leg", "--seeds", "1.9"], ["--seeds", "'1.9'"]),
+    ("seeds_range_backwards", None, ["drift_leg", "--seeds", "5:3"], ["--seeds='5:3'", "range A:B"]),
+    ("seeds_range_open", None, ["drift_leg", "--seeds", "3:"], ["--seeds='3:'", "range A:B"]),
     ("algos_empty", None, ["drift_leg", "--algos", ""], ["--algos=''"]),
     ("algos_trailing_comma", None, ["drift_leg", "--algos", "sac,"], ["--algos=''"]),
     ("algos_twice", None, ["drift_leg", "--algos", "sac,sac"], ["--algos='sac,sac'", "once"]),
@@ -153,3 +156,11 @@ def test_builtin_scenario_names_match_the_schedules():
         assert schedules.builtin_contexts(name, 60000)
     with pytest.raises(ConfigError, match=re.escape(str(list(SCENARIOS)))):
         schedules.builtin_contexts("nope", 60000)
+
+
+def test_seeds_are_a_count_or_a_range_in_flags_and_study_files(tmp_path):
+    from gmbcd_jax.validation import check_run_args, load, seed_range
+    assert seed_range("--seeds", "3") == (0, 1, 2) and seed_range("--seeds", "3:5") == (3, 4)
+    check_run_args("3:5")
+    (tmp_path / "s.yaml").write_text(CTX + "seeds: 3:5\n")  # not YAML 1.1's base-60 integer 185
+    assert load(str(tmp_path / "s.yaml")).seeds == (3, 4)

@@ -225,6 +225,39 @@ def test_bad_steps_found_by_the_config_change_nothing(tmp_path, reference, capsy
     assert tree_hash(tmp_path) == before
 
 
+def test_added_seeds_join_the_tables_with_the_bits_of_a_batch_of_that_width(tmp_path, reference):
+    """`--seeds 1:3 --force` on seeds 0-1: seed 1 runs again beside seed 2, with the bits it had
+    beside seed 0 (a batch of another width would differ: test_trainer), and joins seed 0's rows."""
+    out, _ = _copy(reference, tmp_path)
+    assert cli_main(["experiment", str(reference[0]), "--preset", "tiny", "--out", str(out),
+                     "--seeds", "1:3", "--force", "--no-progress"]) == 0
+    for name in ("episodes.csv", "contexts.csv", "events.csv"):
+        ref, now = (_episodes(d / "game_mbcd" / name) for d in (reference[1], out))
+        seed = lambda rows, s: [r for r in rows if r["seed"] == s]
+        assert seed(now, "0") == seed(ref, "0") and seed(now, "1") == seed(ref, "1"), name
+        assert {r["seed"] for r in now} == {"0", "1", "2"} or name == "events.csv", name  # seed 2: none
+    assert [p.name for p in (out / "game_mbcd").iterdir() if p.name.startswith("seeds_")] == []
+    exp = json.loads((out / "experiment.json").read_text())
+    assert exp["seeds"] == {"game_mbcd": [0, 1, 2]} and sorted(exp["cards"]["game_mbcd"]) == ["0", "1", "2"]
+    assert exp["cards"]["game_mbcd"]["2"] == jax.devices()[0].device_kind
+    assert json.loads((out / "summary.json").read_text())["algorithms"]["game_mbcd"]["n_seeds"] == 3
+
+
+@pytest.mark.parametrize("args,line", [
+    (["--seeds", "1:3"], "error: --seeds='1:3' is invalid: seeds [1] of game_mbcd are already in "
+     "{out}/game_mbcd: pass --force to run them again, --resume to continue them, or other seeds "
+     "(next free: 2:4)"),
+    (["--seeds", "2:4", "--steps", "2000"], "error: steps=2000 is invalid: added seeds join the run "
+     "saved in {out}/experiment.json, which has 1000: pass the same inputs, or --force to start over"),
+], ids=["seed_present", "other_steps"])
+def test_added_seeds_that_do_not_fit_are_refused_and_change_nothing(tmp_path, reference, capsys, args, line):
+    out, _ = _copy(reference, tmp_path)
+    before = tree_hash(tmp_path)
+    assert cli_main(["experiment", str(reference[0]), "--preset", "tiny", "--out", str(out), *args]) == 2
+    assert capsys.readouterr().err.strip() == line.format(out=out)
+    assert tree_hash(tmp_path) == before
+
+
 def test_existing_results_are_not_overwritten(tmp_path, capsys):
     study = _study(tmp_path, "guarded")
     out = tmp_path / "res"
