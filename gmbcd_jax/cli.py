@@ -1,4 +1,4 @@
-"""Command line: `python -m gmbcd_jax experiment NAME|study.yaml [...]`, `results`, `list`."""
+"""Command line: `python -m gmbcd_jax experiment NAME|study.yaml [...]`, `results`, `list`, `jobs`."""
 from __future__ import annotations
 
 import argparse
@@ -43,14 +43,16 @@ def _parser() -> argparse.ArgumentParser:
     e = sub.add_parser("experiment", help="run a thesis study (or a YAML study/scenario file)",
                        epilog=EPILOG.format(presets=presets), formatter_class=argparse.RawDescriptionHelpFormatter)
     e.add_argument("name", metavar="NAME", help="a study or suite name (see `list`) or a path to a YAML file")
-    e.add_argument("--seeds", type=int, help="number of seeds (default: the study's; at most 2 at the quick preset)")
+    e.add_argument("--seeds", help="a number of seeds n (seeds 0..n-1) or a range A:B (seeds A..B-1), which "
+                   "joins the seeds already in --out (default: the study's; at most 2 at the quick preset)")
     e.add_argument("--algos", help="comma-separated algorithms: game_mbcd,mbcd,pal,sac (default: the study's)")
     e.add_argument("--steps", type=int, help="env steps per run (scales the scenario)")
     e.add_argument("--preset", help=f"one of {', '.join(PRESETS)} (below); default: thesis on an "
                    "accelerator, quick on a CPU")
     e.add_argument("--out", help="results directory (default results/<name>; for a suite, the "
                    "folder of its studies' directories, default results/)")
-    e.add_argument("--force", action="store_true", help="overwrite an existing results directory")
+    e.add_argument("--force", action="store_true", help="overwrite an existing results directory (with "
+                   "--seeds, only those seeds' results)")
     e.add_argument("--resume", action="store_true", help="continue the same run from its last checkpoints")
     e.add_argument("--no-progress", action="store_true", help="no progress bar")
     e.add_argument("--verbose", action="store_true", help="show third-party warnings and messages")
@@ -59,6 +61,14 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--out", help="results directory (default results/<name>)")
     r.add_argument("--verbose", action="store_true", help="show third-party warnings and messages")
     sub.add_parser("list", help="list the built-in studies (and suites) with what each runs")
+    j = sub.add_parser("jobs", help="the thesis suite's GPU jobs (experiments/jobs.tsv): done/total "
+                       "and the next undone jobs' commands")
+    j.add_argument("--next", type=int, default=1, metavar="N", help="show the commands of the next N "
+                   "undone jobs (default 1)")
+    j.add_argument("--print-commands", action="store_true", help="print only those commands, one a "
+                   "line: eval \"$(python -m gmbcd_jax jobs --next 1 --print-commands)\"")
+    j.add_argument("--write", action="store_true", help="rewrite the plan from its fields and the "
+                   "results that have landed")
     return p
 
 
@@ -89,6 +99,9 @@ def main(argv=None) -> int:
         if args.command == "list":
             print(listing())
             return 0
+        if args.command == "jobs":
+            from gmbcd_jax import jobs
+            return jobs.main(args.next, args.print_commands, args.write)
         if args.command == "results":
             out = args.out or (args.name if os.path.isdir(args.name) else os.path.join("results", args.name))
             if not os.path.exists(os.path.join(out, "experiment.json")):
