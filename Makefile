@@ -8,7 +8,7 @@ NAME ?= drift_leg
 ARGS := $(if $(SEEDS),--seeds $(SEEDS)) $(if $(ALGOS),--algos $(ALGOS)) $(if $(STEPS),--steps $(STEPS)) \
         $(if $(PRESET),--preset $(PRESET)) $(if $(OUT),--out $(OUT)) $(if $(FORCE),--force)
 
-.PHONY: install test experiment results bench clean
+.PHONY: install test experiment results claims bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +28,11 @@ experiment: $(STAMP)
 
 results: $(STAMP)
 	$(PY) -m gmbcd_jax results $(NAME) $(if $(OUT),--out $(OUT))
+
+# The job plan's status (experiments/jobs.tsv) and docs/RESULTS.md's claims table, from docs/results/.
+claims: $(STAMP)
+	$(PY) -m gmbcd_jax jobs --write
+	$(PY) -m gmbcd_jax claims
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.run $(if $(PRESET),--preset $(PRESET))

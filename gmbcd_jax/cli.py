@@ -1,4 +1,5 @@
-"""Command line: `python -m gmbcd_jax experiment NAME|study.yaml [...]`, `results`, `list`, `jobs`."""
+"""Command line: `python -m gmbcd_jax experiment NAME|study.yaml [...]`, `results`, `list`, `jobs`,
+`claims`."""
 from __future__ import annotations
 
 import argparse
@@ -9,7 +10,7 @@ import os
 import sys
 import warnings
 
-from gmbcd_jax.validation import PRESETS, ConfigError, check_run_args, listing, load
+from gmbcd_jax.validation import PRESETS, STUDY_DIR, ConfigError, check_run_args, listing, load
 
 EPILOG = """presets (--preset):
 {presets}
@@ -69,6 +70,8 @@ def _parser() -> argparse.ArgumentParser:
                    "line: eval \"$(python -m gmbcd_jax jobs --next 1 --print-commands)\"")
     j.add_argument("--write", action="store_true", help="rewrite the plan from its fields and the "
                    "results that have landed")
+    sub.add_parser("claims", help="rewrite docs/RESULTS.md's claims table from the results of the job "
+                   "plan that have landed (run `results` first where tables changed)")
     return p
 
 
@@ -102,6 +105,14 @@ def main(argv=None) -> int:
         if args.command == "jobs":
             from gmbcd_jax import jobs
             return jobs.main(args.next, args.print_commands, args.write)
+        if args.command == "claims":
+            from gmbcd_jax import jobs
+            from gmbcd_jax.experiments import claims
+            fields, _ = jobs.read_plan()
+            doc = STUDY_DIR.parent / "docs" / "RESULTS.md"
+            claims.write(doc, STUDY_DIR.parent / fields["out"], fields["preset"])
+            print(doc)
+            return 0
         if args.command == "results":
             out = args.out or (args.name if os.path.isdir(args.name) else os.path.join("results", args.name))
             if not os.path.exists(os.path.join(out, "experiment.json")):

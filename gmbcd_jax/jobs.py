@@ -7,7 +7,6 @@ import csv
 import dataclasses
 import json
 import os
-import pathlib
 import sys
 
 from gmbcd_jax.validation import STUDY_DIR, check_number, load, load_study, seed_range, seed_text
@@ -85,7 +84,7 @@ def write_plan(path: os.PathLike | str, fields: dict, jobs: list[Job]) -> None:
 def landed(fields: dict, study: str) -> dict[str, set]:
     """Per algorithm, the seeds whose runs in <out>/<study>/episodes.csv reached the study's steps,
     if that folder holds runs at the plan's preset."""
-    d = pathlib.Path(fields["out"]) / study
+    d = STUDY_DIR.parent / fields["out"] / study
     if not (d / "episodes.csv").exists() or not (d / "experiment.json").exists():
         return {}
     exp = json.loads((d / "experiment.json").read_text())

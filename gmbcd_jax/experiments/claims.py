@@ -1,0 +1,174 @@
+"""The thesis's claims tested on the results that have landed (docs/results/<study>/summary.json):
+each claim is a few tests of one per-seed measure between two algorithms (or of one algorithm's
+measure against 0), each with a verdict by `RULE`; `write` puts the table into docs/RESULTS.md
+between the CLAIMS markers. No jax import."""
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+from typing import NamedTuple
+
+import numpy as np
+from scipy import stats
+
+from gmbcd_jax.experiments.analysis import format_stat, stat
+
+ALPHA = 0.05
+MIN_SEEDS = 3
+START, END = "<!-- claims:start -->", "<!-- claims:end -->"
+RULE = (f"Welch's t-test on the per-seed values (one-sample t-test against 0 where a claim is about "
+        f"one algorithm's sign): **reproduced** when the one-sided p < {ALPHA} in the claimed "
+        f"direction, **not reproduced** when it is < {ALPHA} in the opposite one, **unclear** "
+        f"otherwise or with fewer than {MIN_SEEDS} seeds of an algorithm; a claim of several tests "
+        "is reproduced when all are, not reproduced when one is, and unclear otherwise; **not "
+        "measured** without data at the preset.")
+MEASURES = {
+    "auc": "AUC: the sum of the run's episodic returns",
+    "final_return": "final return: mean return of the run's last 5 episodes",
+    "context_return": "mean return of the run's episodes in the change's post-change context",
+    "drop": "drop: mean return of the 5 episodes before the change minus the lowest of the 10 after it",
+    "recovery_steps": "steps from the change until an episode wins back 90% of the drop (not "
+                      "recovered: the steps to the context's end)",
+    "transfer": "final return minus the mean return of the 5 episodes before the change (< 0: "
+                "negative transfer)",
+    "loglik_slope": "least-squares slope per 1000 steps of the live rollout model's mean "
+                    "log-likelihood over the batches of 30K-38K (> 0: fits recent batches best)",
+}
+
+
+class Test(NamedTuple):
+    """`algo`'s measure is greater (sign +1) or smaller (-1) than `other`'s, or than 0 (other None)."""
+    study: str
+    measure: str
+    algo: str
+    other: str | None
+    sign: int
+
+
+def _vs(study, measure, sign, others=("mbcd", "pal")):
+    return [Test(study, measure, "game_mbcd", o, sign) for o in others]
+
+
+CLAIMS = [
+    ("Game-MBCD beats MBCD and PAL in sample efficiency and asymptotic return on a stationary "
+     "context (Fig. 2)", _vs("stationary", "auc", 1) + _vs("stationary", "final_return", 1)),
+    ("Model-based Game-MBCD is more sample-efficient than model-free SAC (the Dyna-style premise)",
+     _vs("stationary", "auc", 1, ("sac",))),
+    ("It follows a leg drift where MBCD drops, with a higher return than both (Fig. 3)",
+     _vs("drift_leg", "context_return", 1) + _vs("drift_leg", "drop", -1, ("mbcd",))),
+    ("Its rollout model fits recent batches best during the drift (sigmoid), MBCD's the old ones (Fig. 4)",
+     [Test("loglik_drift", "loglik_slope", "game_mbcd", None, 1),
+      Test("loglik_drift", "loglik_slope", "mbcd", None, -1)]),
+    ("It keeps a high return under a velocity drift; MBCD and PAL drop (Fig. 5)",
+     _vs("drift_vel", "context_return", 1) + _vs("drift_vel", "drop", -1)),
+    ("Smaller drop and faster recovery after an abrupt leg failure; PAL shows negative transfer (Fig. 6)",
+     _vs("abrupt_leg", "drop", -1) + _vs("abrupt_leg", "recovery_steps", -1)
+     + [Test("abrupt_leg", "transfer", "pal", None, -1)]),
+    ("The same for an abrupt velocity change (Fig. 7)",
+     _vs("abrupt_vel", "drop", -1) + _vs("abrupt_vel", "recovery_steps", -1)
+     + [Test("abrupt_vel", "transfer", "pal", None, -1)]),
+]
+
+
+def per_seed(summary: dict, algo: str, measure: str) -> list[float]:
+    """The measure's value for each of algo's seeds (change and context: the study's first change)."""
+    runs = summary.get("per_seed", {}).get(algo, {})
+    change = summary["changes"][0] if summary.get("changes") else None
+    out = []
+    for run in runs.values():
+        if measure in ("auc", "final_return", "loglik_slope"):
+            v = run.get(measure)
+        elif measure == "context_return":
+            v = run["mean_return_per_context"][change["post_context"]]
+        elif measure == "recovery_steps":
+            v = run["recovery_steps"][0]
+            v = change["post_end"] - change["step"] if v is None else v
+        elif measure == "transfer":
+            pre = run["pre_change_level"][0]
+            v = None if pre is None else run["final_return"] - pre
+        else:
+            v = run[measure][0]
+        out.append(math.nan if v is None else float(v))
+    return out
+
+
+def verdict(a: list[float], b: list[float] | None, sign: int) -> tuple[str, float]:
+    """(verdict, one-sided p in the claimed direction) of "a > b" (sign 1) or "a < b" (-1); b None: 0."""
+    a = np.asarray(a, float)[np.isfinite(a)]
+    b = None if b is None else np.asarray(b, float)[np.isfinite(b)]
+    if not a.size or (b is not None and not b.size):
+        return "not measured", math.nan
+    if a.size < MIN_SEEDS or (b is not None and b.size < MIN_SEEDS):
+        return "unclear", math.nan
+    side = "greater" if sign > 0 else "less"
+    p = (stats.ttest_1samp(a, 0.0, alternative=side) if b is None
+         else stats.ttest_ind(a, b, equal_var=False, alternative=side)).pvalue
+    if p < ALPHA:
+        return "reproduced", float(p)
+    if 1 - p < ALPHA:  # the opposite one-sided p of a continuous t statistic
+        return "not reproduced", float(p)
+    return "unclear", float(p)
+
+
+def combined(verdicts: list[str]) -> str:
+    if "not reproduced" in verdicts:
+        return "not reproduced"
+    if all(v == "reproduced" for v in verdicts):
+        return "reproduced"
+    return "not measured" if all(v == "not measured" for v in verdicts) else "unclear"
+
+
+def _study(root: pathlib.Path, study: str, preset: str):
+    """The study's summary and experiment at the preset (None, None without them)."""
+    d = root / study
+    if not (d / "summary.json").exists():
+        return None, None
+    summary = json.loads((d / "summary.json").read_text())
+    if summary.get("preset") != preset:
+        return None, None
+    return summary, json.loads((d / "experiment.json").read_text())
+
+
+def rows(root: pathlib.Path, preset: str) -> list[list[str]]:
+    """The claims table's rows: one per test, the claim and its verdict on the first."""
+    loaded = {s: _study(root, s, preset) for s in {t.study for _, tests in CLAIMS for t in tests}}
+    out = []
+    for claim, tests in CLAIMS:
+        cells, verdicts = [], []
+        for t in tests:
+            summary, exp = loaded[t.study]
+            values = {a: per_seed(summary, a, t.measure) if summary else [] for a in (t.algo, t.other) if a}
+            v, p = verdict(values[t.algo], values.get(t.other), t.sign)
+            verdicts.append(v)
+            rel = ">" if t.sign > 0 else "<"
+            numbers = " vs ".join(f"{a} {format_stat(stat(x), len(x))} (n={stat(x)['n']})"
+                                  for a, x in values.items()) if summary else "-"
+            cards = sorted({c for a in values for c in (exp or {}).get("cards", {}).get(a, {}).values()})
+            cells.append([f"`{t.study}` {t.measure}: {t.algo} {rel} {t.other or 0}", v, numbers,
+                          "-" if math.isnan(p) else f"{p:.3g}", preset if summary else "-",
+                          ", ".join(cards) or "-"])
+        for i, c in enumerate(cells):
+            out.append([claim if i == 0 else "", combined(verdicts) if i == 0 else ""] + c)
+    return out
+
+
+def table(root: pathlib.Path, preset: str) -> str:
+    """The markdown between the markers: the table, the measures and the rule."""
+    head = ["thesis claim (§6)", "claim verdict", "test", "verdict", "mean ± std per algorithm",
+            "p (one-sided)", "preset", "card"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows(root, preset)]
+    lines += ["", "Measures (per seed, from `summary.json`; changes and contexts: the study's first "
+              "change and the context after it):"] + [f"- **{k}**: {v}" for k, v in MEASURES.items()]
+    lines += ["", "Verdicts: " + RULE, ""]
+    return "\n".join(lines)
+
+
+def write(doc: pathlib.Path, root: pathlib.Path, preset: str) -> None:
+    """Replaces the text between the claims markers of doc with the table."""
+    text = doc.read_text()
+    if START not in text or END not in text:
+        raise ValueError(f"{doc} has no {START} ... {END} markers")
+    head, rest = text.split(START, 1)
+    doc.write_text(head + START + "\n" + table(root, preset) + END + rest.split(END, 1)[1])
