@@ -4,11 +4,11 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 NAME ?= drift_leg
-# Optional study arguments: SEEDS=n ALGOS=a,b STEPS=n PRESET=thesis|quick OUT=dir FORCE=1
+# Optional study arguments: SEEDS=n or A:B (seeds A..B-1, beside those in OUT) ALGOS=a,b STEPS=n PRESET=thesis|quick OUT=dir FORCE=1
 ARGS := $(if $(SEEDS),--seeds $(SEEDS)) $(if $(ALGOS),--algos $(ALGOS)) $(if $(STEPS),--steps $(STEPS)) \
         $(if $(PRESET),--preset $(PRESET)) $(if $(OUT),--out $(OUT)) $(if $(FORCE),--force)
 
-.PHONY: install test experiment results bench clean
+.PHONY: install test experiment results claims bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -30,6 +30,11 @@ experiment: $(STAMP)
 
 results: $(STAMP)
 	$(PY) -m gmbcd_jax results $(NAME) $(if $(OUT),--out $(OUT))
+
+# The job plan's status (experiments/jobs.tsv) and docs/RESULTS.md's claims table, from docs/results/.
+claims: $(STAMP)
+	$(PY) -m gmbcd_jax jobs --write
+	$(PY) -m gmbcd_jax claims
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.run $(if $(PRESET),--preset $(PRESET))
