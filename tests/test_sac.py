@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from gmbcd_jax.agents.networks import tanh_gaussian_sample
-from gmbcd_jax.agents.sac import SACConfig, sac_init, sac_train, select_action
+from gmbcd_jax.agents.sac import SACConfig, sac_init, sac_train, select_action, temperature_loss
 from gmbcd_jax.buffers import (Transition, buffer_add_batch, buffer_init, buffer_sample,
                                buffer_sample_mixed)
 from gmbcd_jax.validation import ConfigError
@@ -167,11 +167,22 @@ def test_temperature_rises_when_entropy_is_below_target():
     assert SMALL.init_alpha < float(metrics["alpha"]) < float(jnp.exp(state.log_alpha))
 
 
+@pytest.mark.parametrize("alpha_loss", ["alpha", "log_alpha"])
+def test_temperature_loss_gradient(alpha_loss):
+    """d/d log alpha: alpha (H - target) (eq. 18 in alpha) or H - target (in log alpha)."""
+    cfg = SACConfig(alpha_loss=alpha_loss)
+    log_alpha, entropy, target = jnp.log(0.2), jnp.float32(-4.0), -6.0
+    grad = float(jax.grad(temperature_loss, argnums=1)(cfg, log_alpha, entropy, target))
+    assert grad == pytest.approx((0.2 if alpha_loss == "alpha" else 1.0) * 2.0, rel=1e-5)
+
+
 def test_config_errors_name_the_field():
     with pytest.raises(ConfigError, match="sac.gamma"):
         SACConfig(gamma=1.0).validate()
     with pytest.raises(ConfigError, match="sac.hidden"):
         SACConfig(hidden=()).validate()
+    with pytest.raises(ConfigError, match="sac.alpha_loss"):
+        SACConfig(alpha_loss="alfa").validate()
     with pytest.raises(ConfigError, match="agent.tau"):
         SACConfig(tau=0.0).validate("agent.")
     SACConfig().validate()

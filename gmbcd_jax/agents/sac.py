@@ -20,9 +20,12 @@ from flax import struct
 from gmbcd_jax.agents.networks import (policy_apply, policy_init, q_apply, q_init,
                                        tanh_gaussian_sample)
 from gmbcd_jax.buffers import Transition
-from gmbcd_jax.validation import ConfigError, check_number
+from gmbcd_jax.validation import ConfigError, check_choice, check_number
 
 METRICS = ("q_loss", "policy_loss", "alpha", "entropy")
+# The temperature's loss: alpha (entropy - target) ("alpha", Haarnoja et al. 2018b eq. 18) or
+# log alpha (entropy - target) ("log_alpha", softlearning's and Stable-Baselines3's code).
+ALPHA_LOSSES = ("alpha", "log_alpha")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,6 +37,7 @@ class SACConfig:
     gamma: float = 0.99
     tau: float = 0.005
     init_alpha: float = 1.0
+    alpha_loss: str = "alpha"
     target_entropy: float | None = None  # None: -act_dim
     log_std_min: float = -20.0
     log_std_max: float = 2.0
@@ -49,6 +53,7 @@ class SACConfig:
         check_number(f"{where}gamma", self.gamma, lo=0, hi=1, hi_open=True)
         check_number(f"{where}tau", self.tau, lo=0, hi=1, lo_open=True)
         check_number(f"{where}init_alpha", self.init_alpha, lo=0, lo_open=True)
+        check_choice(f"{where}alpha_loss", self.alpha_loss, ALPHA_LOSSES)
         if self.target_entropy is not None:
             check_number(f"{where}target_entropy", self.target_entropy)
         check_number(f"{where}log_std_min", self.log_std_min)
@@ -102,6 +107,12 @@ def select_action(cfg: SACConfig, policy_params: list, obs: jax.Array, key: jax.
     return sample_action(cfg, policy_params, obs, key)[0]
 
 
+def temperature_loss(cfg: SACConfig, log_alpha: jax.Array, entropy: jax.Array, target: float) -> jax.Array:
+    """The temperature's loss (cfg.alpha_loss), its entropy term held fixed."""
+    coef = jnp.exp(log_alpha) if cfg.alpha_loss == "alpha" else log_alpha
+    return coef * jax.lax.stop_gradient(entropy - target)
+
+
 def sac_update(cfg: SACConfig, state: SACState, batch: Transition, key: jax.Array):
     """One gradient step on critics, then policy, then temperature; then the target update."""
     opt = _optimizer(cfg)
@@ -132,8 +143,7 @@ def sac_update(cfg: SACConfig, state: SACState, batch: Transition, key: jax.Arra
 
     entropy = -jnp.mean(log_prob)
     target_entropy = cfg.entropy_target(batch.action.shape[-1])
-    alpha_grad = jax.grad(lambda la: jnp.exp(la) * jax.lax.stop_gradient(entropy - target_entropy))(
-        state.log_alpha)
+    alpha_grad = jax.grad(temperature_loss, argnums=1)(cfg, state.log_alpha, entropy, target_entropy)
     alpha_step, alpha_opt_state = opt.update(alpha_grad, state.alpha_opt_state)
     log_alpha = optax.apply_updates(state.log_alpha, alpha_step)
 
