@@ -146,8 +146,8 @@ def test_yaml_scenario(tmp_path):
 
 
 @pytest.mark.parametrize("contexts,field,fragment", [
-    ([{"type": "stationary", "duration": 0}], "contexts[0].duration", ">= 1"),
-    ([{"type": "stationary", "duration": -5}], "contexts[0].duration", ">= 1"),
+    ([{"type": "stationary", "duration": 0}], "contexts[0].duration", "[1, 2147483647]"),
+    ([{"type": "stationary", "duration": -5}], "contexts[0].duration", "[1, 2147483647]"),
     ([{"type": "stationary", "duration": 10, "leg_factr": 0.5}], "contexts[0].leg_factr", "leg_factor"),
     ([{"type": "drift", "duration": 10, "leg_factor": 0.0}], "contexts[0].type", "drift must follow"),
     ([{"type": "stationary", "duration": 10, "leg_factor": 1.5}], "contexts[0].leg_factor", "[0.0, 1.0]"),

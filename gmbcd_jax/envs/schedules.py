@@ -16,12 +16,11 @@ import yaml
 from flax import struct
 
 from gmbcd_jax.envs.halfcheetah import EnvParams
-from gmbcd_jax.validation import ConfigError, check_choice, check_keys, check_number
+from gmbcd_jax.validation import (CONTEXT_VALUES, ConfigError, check_choice, check_contexts, check_keys,
+                                  check_number)
 
-PARAM_NAMES = ("leg_factor", "target_velocity", "wind")
+PARAM_NAMES = CONTEXT_VALUES  # EnvParams fields a context sets
 DEFAULT_VALUES = {"leg_factor": 1.0, "target_velocity": 1.5, "wind": 0.0}
-CONTEXT_KEYS = ("type", "duration") + PARAM_NAMES
-TYPES = ("stationary", "drift")
 
 
 @struct.dataclass
@@ -59,31 +58,12 @@ def params_at(scn: Scenario, t: jax.Array) -> tuple[EnvParams, jax.Array]:
 def from_contexts(contexts: Sequence[Mapping[str, Any]], where: str = "contexts",
                   pad_to: int | None = None) -> Scenario:
     """Builds a validated Scenario from a list of context dicts (the YAML format)."""
-    if not isinstance(contexts, (list, tuple)) or len(contexts) == 0:
-        raise ConfigError(where, contexts, "must be a non-empty list of contexts")
+    check_contexts(list(contexts) if isinstance(contexts, tuple) else contexts, where)
     rows, start, prev = [], 0, dict(DEFAULT_VALUES)
-    for i, ctx in enumerate(contexts):
-        at = f"{where}[{i}]"
-        if not isinstance(ctx, Mapping):
-            raise ConfigError(at, ctx, "must be a mapping with keys " + ", ".join(CONTEXT_KEYS))
-        check_keys(at + ".", ctx.keys(), CONTEXT_KEYS)
-        kind = ctx.get("type", "stationary")
-        check_choice(at + ".type", kind, TYPES)
-        if kind == "drift" and (i == 0 or rows[-1][2]):
-            raise ConfigError(at + ".type", kind, "a drift must follow a stationary context "
-                              "(not be the first context, nor follow another drift)")
-        if "duration" not in ctx:
-            raise ConfigError(at + ".duration", None, "is required: a positive integer number of steps")
-        check_number(at + ".duration", ctx["duration"], lo=1, integer=True)
-        vals = {}
-        for name in PARAM_NAMES:
-            v = ctx.get(name, prev[name])
-            if name == "leg_factor":
-                check_number(f"{at}.{name}", v, lo=0.0, hi=1.0)
-            else:
-                check_number(f"{at}.{name}", v)
-            vals[name] = float(v)
-        rows.append((start, int(ctx["duration"]), kind == "drift", [vals[n] for n in PARAM_NAMES]))
+    for ctx in contexts:
+        vals = {name: float(ctx.get(name, prev[name])) for name in PARAM_NAMES}
+        rows.append((start, int(ctx["duration"]), ctx.get("type", "stationary") == "drift",
+                     [vals[n] for n in PARAM_NAMES]))
         start += int(ctx["duration"])
         prev = vals
     n = len(rows)
