@@ -54,7 +54,8 @@ def run(steps: int, seeds: list[int], variants: list[str], overrides: dict, eval
     def evaluate(state):
         policies = jax.tree.map(lambda x: x[:, 0], state.lib.slots.agent.policy_params)
         keys = jax.vmap(lambda i: jax.random.key(1_000_000 + i))(jnp.arange(len(runs)))
-        return jax.vmap(lambda p, k: evaluate_policy(trainer.env, cfg.sac, p, k))(policies, keys)
+        rewards, velocity = jax.vmap(lambda p, k: evaluate_policy(trainer.env, cfg.sac, p, k))(policies, keys)
+        return rewards.sum(-1), velocity.mean(-1)
 
     state, t0 = batch.init(), time.perf_counter()
     curves = {f"{v}/{s}": [] for v, s in runs}

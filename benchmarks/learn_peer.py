@@ -37,11 +37,10 @@ import jax
 import numpy as np
 
 from benchmarks.run import set_overrides, versions
-from gmbcd_jax.agents.sac import select_action
 from gmbcd_jax.config import make_config, to_dict
 from gmbcd_jax.detection.library import live_slot
-from gmbcd_jax.envs.halfcheetah import EnvParams
 from gmbcd_jax.envs.schedules import builtin
+from gmbcd_jax.trainer.evaluate import evaluate_policy
 from gmbcd_jax.trainer.runner import BatchRun
 
 EVAL_SEED = 1234
@@ -152,15 +151,7 @@ class Ours:
 
     def _episode(self, state, key):
         """Rewards and x-velocities of one deterministic episode of state's live policy from reset(key)."""
-        env, sac_cfg = self.batch.trainer.env, self.cfg.sac
-        policy = live_slot(state.lib).agent.policy_params
-
-        def step(s, _):
-            s, info = env.step(s, select_action(sac_cfg, policy, s.obs, key, deterministic=True),
-                               EnvParams.default())
-            return s, (info.reward, info.x_velocity)
-
-        return jax.lax.scan(step, env.reset(key), None, length=self.cfg.episode_length)[1]
+        return evaluate_policy(self.batch.trainer.env, self.cfg.sac, live_slot(state.lib).agent.policy_params, key)
 
     def run(self, evals: Sequence[int], log=print) -> tuple[list[dict], float, object]:
         """Per seed {"evals", "train_returns"}, the batch's wall seconds and its final state."""

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 
 from gmbcd_jax.agents.sac import SACConfig, select_action
 from gmbcd_jax.envs.halfcheetah import EnvParams, NonStationaryHalfCheetah
@@ -10,8 +9,8 @@ from gmbcd_jax.envs.halfcheetah import EnvParams, NonStationaryHalfCheetah
 
 def evaluate_policy(env: NonStationaryHalfCheetah, sac_cfg: SACConfig, policy_params: list,
                     key: jax.Array, params: EnvParams | None = None, steps: int | None = None):
-    """(return, mean x-velocity) of one episode (env.cfg.episode_length steps by default) from
-    env.reset(key) under fixed env params (default: healthy, 1.5 m/s, no wind); jit/vmap-able."""
+    """Per-step (rewards, x-velocities) of one episode (env.cfg.episode_length steps by default)
+    from env.reset(key) under fixed env params (default: healthy, 1.5 m/s, no wind); jit/vmap-able."""
     params = EnvParams.default() if params is None else params
 
     def step(state, _):
@@ -19,6 +18,4 @@ def evaluate_policy(env: NonStationaryHalfCheetah, sac_cfg: SACConfig, policy_pa
         state, info = env.step(state, action, params)
         return state, (info.reward, info.x_velocity)
 
-    _, (reward, velocity) = jax.lax.scan(step, env.reset(key), None,
-                                         length=steps or env.cfg.episode_length)
-    return reward.sum(), jnp.mean(velocity)
+    return jax.lax.scan(step, env.reset(key), None, length=steps or env.cfg.episode_length)[1]
