@@ -244,7 +244,8 @@ def main(argv=None) -> list[dict]:
     if not evals or max(evals) > args.steps:
         ap.error(f"--evals {evals}: expected env steps up to --steps {args.steps}")
     overrides = set_overrides(args.set)
-    common = {"machine": machine(), "jax_backend": jax.default_backend()}
+    common = {"machine": machine(), "jax_backend": jax.default_backend(),
+              "device": jax.devices()[0].device_kind}
     records = []
     if "ours" in agents:
         ours = Ours(seeds, args.steps, overrides, args.preset)

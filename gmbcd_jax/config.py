@@ -154,6 +154,9 @@ class Config:
             self.model.validate("model.")
             self.fit.validate("fit.")
             self.m2ac.validate("m2ac.")
+            if self.m2ac.n_elites > self.model.n_members:
+                raise ConfigError("m2ac.n_elites", self.m2ac.n_elites,
+                                  f"must be <= model.n_members ({self.model.n_members}); 0 = all members")
         self.cusum.validate("cusum.")
         if self.schedule.d_sub_size > self.cusum.dataset_capacity:
             raise ConfigError("schedule.d_sub_size", self.schedule.d_sub_size,
@@ -164,10 +167,11 @@ class Config:
 # What each algorithm and preset changes from the defaults (Appendix B sizes = "thesis").
 ALGORITHM_DEFAULTS: dict[str, dict] = {
     "game_mbcd": {},
-    # MBCD's own code (docs/ALGORITHMS.md): one all-data model, 1-step unmasked rollouts, 20 SAC
-    # steps every env step on model data only, its F schedule and D_sim size, a 10% holdout.
-    "mbcd": {"m2ac": {"horizon": 1, "keep_ratio": 1.0, "penalty": 0.0},
-             "fit": {"holdout_ratio": 0.1},
+    # MBCD's own code (docs/ALGORITHMS.md): one all-data model, 1-step unmasked rollouts from its
+    # 2 elites, 20 SAC steps every env step on model data only, its F schedule and D_sim size, a
+    # 10% holdout, stopping on the holdout MSE.
+    "mbcd": {"m2ac": {"horizon": 1, "keep_ratio": 1.0, "penalty": 0.0, "n_elites": 2},
+             "fit": {"holdout_ratio": 0.1, "stop_metric": "mse"},
              "schedule": {"f_bounds": [250, 5000, 40000, 60000], "f_values": [10, 100, 250, 5000, 2000],
                           "eta_bounds": [], "eta_values": [20], "sac_every": 1, "real_ratio": 0.0,
                           "horizon_ramp": [0, 0], "sim_capacity": 400_000}},

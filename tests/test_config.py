@@ -37,6 +37,10 @@ BAD = [
     ({"chunk_episodes": 0}, "chunk_episodes", ">= 1"),
     ({"metrics_block": 333}, "metrics_block", "divide"),
     ({"model": "big"}, "model", "mapping"),
+    ({"m2ac": {"n_elites": 6}}, "m2ac.n_elites", "model.n_members (5)"),
+    ({"fit": {"stop_metric": "mae"}}, "fit.stop_metric", "'mse'"),
+    ({"sac": {"init": "xavier"}}, "sac.init", "'torch'"),
+    ({"sac": {"squash_eps": -1e-6}}, "sac.squash_eps", "[0, 1]"),
 ]
 
 
@@ -76,3 +80,5 @@ def test_presets_resolve_for_every_algorithm():
             thesis.sac.lr, thesis.sac.gamma) == (5, (200,) * 4, 100000, 10, 0.5, 0.001, 4096, 100.0, 3e-4, 0.99)
     mbcd = make_config("mbcd")
     assert mbcd.m2ac.horizon == 1 and mbcd.m2ac.keep_ratio == 1.0 and tuple(mbcd.schedule.eta_values) == (20,)
+    assert (mbcd.m2ac.n_elites, mbcd.fit.stop_metric) == (2, "mse")  # MBCD's code: 2 elites, MSE
+    assert (thesis.m2ac.n_elites, thesis.fit.stop_metric) == (0, "nll")

@@ -47,7 +47,7 @@ def random_ensemble(seed, scale=0.5):
     p["min_logvar"] = jnp.full_like(p["min_logvar"], -10.0)
     return EnsembleState(params=params, normalizer=Normalizer(
         jnp.asarray(rng.standard_normal(TINY.in_dim), jnp.float32),
-        jnp.asarray(rng.uniform(0.5, 2.0, TINY.in_dim), jnp.float32)))
+        jnp.asarray(rng.uniform(0.5, 2.0, TINY.in_dim), jnp.float32)), holdout_mse=jnp.zeros(TINY.n_members))
 
 
 def constant_ensemble(seed, mean, spread=0.0):

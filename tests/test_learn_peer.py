@@ -86,3 +86,88 @@ def test_merge_replaces_same_agent_settings_and_seed(tmp_path):
     assert sorted((r["settings"]["steps"], r["seed"], r["evals"][0]["return"]) for r in out) == \
         [(100, 0, -30.0), (100, 1, -20.0), (200, 0, -5.0)]
     assert "-25 +- 7" in table(out)
+
+
+def test_sac_update_matches_stable_baselines3():
+    """One SAC step of the project (sac.alpha_loss = log_alpha, squash_eps = 1e-6: SB3's two
+    choices) equals SB3's `SAC.train` step from the same weights, batch and Gaussian noise: 20 steps
+    on random batches, every parameter and log alpha compared (skipped without the peer extras)."""
+    th = pytest.importorskip("torch")
+    pytest.importorskip("stable_baselines3")
+    import collections
+
+    import gymnasium as gym
+    import jax.numpy as jnp
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.type_aliases import ReplayBufferSamples
+
+    from gmbcd_jax.agents.sac import SACConfig, sac_init, sac_update
+    from gmbcd_jax.buffers import Transition
+
+    obs_dim, act_dim, hidden, b = 5, 2, (32, 32), 64
+    cfg = SACConfig(hidden=hidden, batch_size=b, alpha_loss="log_alpha", squash_eps=1e-6, init="torch")
+
+    class Spaces(gym.Env):
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        action_space = gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32)
+
+    th.set_num_threads(1)
+    sb3 = SAC("MlpPolicy", Spaces(), learning_starts=0, batch_size=b, device="cpu", seed=0,
+              policy_kwargs={"net_arch": list(hidden)})
+    sb3.set_logger(configure(None, []))
+    state = sac_init(jax.random.key(0), cfg, obs_dim, act_dim)
+
+    def linears(module):
+        return [m for m in module.modules() if isinstance(m, th.nn.Linear)]
+
+    def load(lin, w, bias):  # torch keeps [out, in]
+        lin.weight.data, lin.bias.data = th.tensor(np.asarray(w).T.copy()), th.tensor(np.asarray(bias).copy())
+
+    def sb3_policy():  # [hidden..., mu | log_std] as the project's one output layer
+        *hid, mu, log_std = linears(sb3.actor)
+        return ([(l.weight.T, l.bias) for l in hid] +
+                [(th.cat([mu.weight, log_std.weight]).T, th.cat([mu.bias, log_std.bias]))])
+
+    pi = state.policy_params
+    for lin, layer in zip(linears(sb3.actor.latent_pi), pi[:-1]):
+        load(lin, layer["w"], layer["b"])
+    load(sb3.actor.mu, pi[-1]["w"][:, :act_dim], pi[-1]["b"][:act_dim])
+    load(sb3.actor.log_std, pi[-1]["w"][:, act_dim:], pi[-1]["b"][act_dim:])
+    for net in (sb3.critic, sb3.critic_target):
+        for c, q in enumerate(net.q_networks):
+            for lin, layer in zip(linears(q), state.q_params):
+                load(lin, layer["w"][c], layer["b"][c])
+
+    noise = collections.deque()  # SB3 draws pi(.|s) first, then pi(.|s'): the project's k_pi, k_next
+    normal_rsample = th.distributions.Normal.rsample
+    th.distributions.Normal.rsample = lambda self, shape=th.Size(): self.loc + self.scale * noise.popleft()
+    rng, update = np.random.default_rng(0), jax.jit(lambda s, bt, k: sac_update(cfg, s, bt, k))
+    try:
+        for i in range(20):
+            bt = Transition(obs=rng.normal(size=(b, obs_dim)), action=rng.uniform(-1, 1, (b, act_dim)),
+                            reward=rng.normal(size=b), next_obs=rng.normal(size=(b, obs_dim)))
+            bt = jax.tree.map(lambda x: np.asarray(x, np.float32), bt)
+            key = jax.random.key(100 + i)
+            k_next, k_pi = jax.random.split(key)
+            noise.extend(th.tensor(np.asarray(jax.random.normal(k, (b, act_dim)))) for k in (k_pi, k_next))
+            t = th.tensor
+            samples = ReplayBufferSamples(t(bt.obs), t(bt.action), t(bt.next_obs), th.zeros(b, 1),
+                                          t(bt.reward[:, None]), None)
+            sb3.replay_buffer.sample = lambda *a, **k: samples
+            sb3.train(gradient_steps=1, batch_size=b)
+            state, _ = update(state, jax.tree.map(jnp.asarray, bt), key)
+            assert not noise  # both sides drew exactly the two noise batches
+    finally:
+        th.distributions.Normal.rsample = normal_rsample
+    detach = lambda x: x.detach().numpy()
+    for (w, bias), layer in zip(sb3_policy(), state.policy_params):
+        np.testing.assert_allclose(layer["w"], detach(w), atol=2e-4)
+        np.testing.assert_allclose(layer["b"], detach(bias), atol=2e-4)
+    for net, params in ((sb3.critic, state.q_params), (sb3.critic_target, state.target_q_params)):
+        for c, q in enumerate(net.q_networks):
+            for lin, layer in zip(linears(q), params):
+                np.testing.assert_allclose(layer["w"][c], detach(lin.weight).T, atol=2e-4)
+                np.testing.assert_allclose(layer["b"][c], detach(lin.bias), atol=2e-4)
+    np.testing.assert_allclose(float(state.log_alpha), float(sb3.log_ent_coef.detach()), atol=1e-6)
+    assert float(state.log_alpha) < -20 * 3e-4 * 0.5  # 20 Adam steps moved it: the test compared updates

@@ -226,6 +226,33 @@ def test_a_traced_horizon_takes_a_prefix_of_the_full_rollout(keep_schedule):
         np.testing.assert_allclose(m["reward_mean"], np.asarray(full.reward)[:n].mean(), rtol=1e-5)
 
 
+def _labelled(holdout_mse):
+    """Member n predicts Δs = n (every dim) with std e^-5 whatever its input; given holdout MSEs."""
+    out = f"Dense_{len(ENS.hidden)}"
+    p = jax.tree.map(np.array, _model().params)
+    p["params"][out]["kernel"][:] = 0.0
+    p["params"][out]["bias"][:, :ENS.out_dim] = np.arange(ENS.n_members)[:, None]
+    p["params"][out]["bias"][:, ENS.out_dim:] = -20.0
+    return _model().replace(params=jax.tree.map(jnp.asarray, p),
+                            holdout_mse=jnp.asarray(holdout_mse, jnp.float32))
+
+
+@pytest.mark.parametrize("n_elites, members", [(0, {0, 1, 2, 3}), (2, {1, 3}), (1, {1})])
+def test_elites_are_the_members_of_least_holdout_mse(n_elites, members):
+    """MBPO's / MBCD's elites: each sample's member is uniform over the n_elites of least holdout
+    MSE (all members for 0)."""
+    cfg = M2ACConfig(n_starts=400, horizon=1, keep_ratio=1.0, n_elites=n_elites)
+    out, _ = rollout(ENS, cfg, SAC, _labelled([0.3, 0.1, 0.4, 0.2]), _policy(), _dataset(20)[0],
+                     jax.random.key(9))
+    delta = np.asarray(out.next_obs - out.obs)
+    used = np.rint(delta[:, 0]).astype(int)
+    np.testing.assert_allclose(delta, np.broadcast_to(used[:, None], delta.shape), atol=0.05)  # readable labels
+    counts = np.bincount(used, minlength=ENS.n_members)
+    assert set(np.flatnonzero(counts)) == members
+    expect = cfg.n_starts / len(members)  # uniform: each within 5 binomial std of its mean
+    assert np.all(np.abs(counts[sorted(members)] - expect) < 5 * np.sqrt(expect))
+
+
 def test_config_errors_name_the_field():
     with pytest.raises(ConfigError, match="m2ac.keep_ratio"):
         M2ACConfig(keep_ratio=0.0).validate()
@@ -238,4 +265,6 @@ def test_config_errors_name_the_field():
     assert M2ACConfig(n_starts=100, keep_ratio=0.29).keep_counts[0] == 29
     with pytest.raises(ConfigError, match="m2ac.horizon"):
         M2ACConfig(horizon=0).validate()
+    with pytest.raises(ConfigError, match="m2ac.n_elites"):
+        M2ACConfig(n_elites=-1).validate()
     M2ACConfig().validate()

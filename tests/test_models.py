@@ -100,7 +100,7 @@ def test_log_likelihood_matches_numpy_network():
     state = jax.jit(ensemble_init, static_argnums=1)(jax.random.key(0), cfg)
     with jax.enable_x64(True):
         state = EnsembleState(jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), state.params),
-                              Normalizer(jnp.asarray(norm_mean), jnp.asarray(norm_std)))
+                              Normalizer(jnp.asarray(norm_mean), jnp.asarray(norm_std)), state.holdout_mse)
         ll = jax.jit(lambda *a: log_likelihood(cfg, *a))(
             state, *map(jnp.asarray, (obs, act, reward, next_obs)))
     x = np.concatenate([obs, act], -1)
@@ -234,12 +234,23 @@ def init():
     return jax.jit(ensemble_init, static_argnums=1)(jax.random.key(0), CFG)
 
 
-def np_nll(state, n, d: Transition):
+def np_member_on(state, n, d: Transition):
+    """Member n's (mean, logvar) on d's rows, and d's targets."""
     x = np.concatenate([d.obs, d.action], -1)
     y = np.concatenate([d.next_obs - d.obs, np.asarray(d.reward)[:, None]], -1)
     mean, logvar = np_member(member_params(state.params, n), np.asarray(state.normalizer.mean),
                              np.asarray(state.normalizer.std), x)
+    return mean, logvar, y
+
+
+def np_nll(state, n, d: Transition):
+    mean, logvar, y = np_member_on(state, n, d)
     return -np_log_prob(y, mean, np.exp(logvar))
+
+
+def np_mse(state, n, d: Transition):
+    mean, _, y = np_member_on(state, n, d)
+    return ((y - mean) ** 2).mean(-1)
 
 
 def np_stop_epoch(history, patience, min_improvement, cap):
@@ -275,11 +286,32 @@ def test_converges_to_noise_entropy_stops_early_and_returns_best(fit, data, init
     np.testing.assert_allclose(info.holdout_nll, ref, rtol=1e-4, atol=1e-5)
     np.testing.assert_array_equal(info.holdout_nll, history[:epochs + 1].min(0))
     assert np.any(info.holdout_nll < history[epochs])
+    mse = [np_mse(state, n, hold).mean() for n in range(CFG.n_members)]
+    np.testing.assert_allclose(info.holdout_mse, mse, rtol=1e-4)
+    np.testing.assert_array_equal(state.holdout_mse, info.holdout_mse)  # what elites rank by
     # normaliser refit on the training rows only
     train = ~np.asarray(info.holdout)
     x = np.concatenate([data.obs, data.action], -1)[train].astype(np.float64)
     np.testing.assert_allclose(state.normalizer.mean, x.mean(0), rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(state.normalizer.std, x.std(0), rtol=1e-4)
+
+
+def test_mse_stop_metric_stops_and_selects_on_the_holdout_mse(data, init):
+    """stop_metric="mse" (MBPO's and MBCD's code): the patience rule and the returned parameters
+    follow the holdout MSE of the mean, not the NLL."""
+    cfg = dataclasses.replace(FIT_CFG, stop_metric="mse")
+    state, info = jax.jit(make_fit(CFG, cfg))(jax.random.key(1), init, data, jnp.ones(ROWS, bool))
+    epochs, history = int(info.epochs), np.asarray(info.history)
+    assert epochs == np_stop_epoch(history, cfg.patience, cfg.min_improvement, cfg.max_epochs) < cfg.max_epochs
+    hold = jax.tree.map(lambda a: np.asarray(a)[np.asarray(info.holdout)], data)
+    mse = np.array([np_mse(state, n, hold).mean() for n in range(CFG.n_members)])
+    nll = np.array([np_nll(state, n, hold).mean() for n in range(CFG.n_members)])
+    np.testing.assert_allclose(history[:epochs + 1].min(0), mse, rtol=1e-4)  # the history is MSE
+    np.testing.assert_allclose(info.holdout_mse, mse, rtol=1e-4)
+    np.testing.assert_allclose(info.holdout_nll, nll, rtol=1e-4, atol=1e-5)
+    assert np.all(mse < 1.5 * np.sum(SIGMA ** 2) / 2)  # near the noise floor: mean of 2 variances
+    # the history is not the NLL's: NLL is negative here, MSE positive
+    assert np.all(history[:epochs + 1] > 0) and np.all(nll < 0)
 
 
 def test_garbage_past_valid_rows_changes_nothing(fit, data, init):

@@ -71,15 +71,52 @@ def test_sac_learns_the_lqr_optimum():
     assert float(jnp.exp(state.log_alpha)) < float(metrics["alpha"]) < 1.0
 
 
-def test_tanh_log_prob_matches_change_of_variables():
+@pytest.mark.parametrize("squash_eps", [0.0, 1e-6, 0.1])
+def test_tanh_log_prob_matches_change_of_variables(squash_eps):
+    """log pi(a) = log N(atanh a) - sum log(1 - a^2 + squash_eps) (exact for 0; SB3's is 1e-6)."""
     mean, log_std = jnp.array([[0.3, -1.2]]), jnp.array([[-0.5, 0.4]])
-    a, log_prob = tanh_gaussian_sample(mean, log_std, jax.random.key(0))
+    a, log_prob = tanh_gaussian_sample(mean, log_std, jax.random.key(0), squash_eps)
     a64 = np.asarray(a, np.float64)
     pre = np.arctanh(a64)
     std = np.exp(np.asarray(log_std, np.float64))
     log_normal = -0.5 * ((pre - np.asarray(mean)) / std) ** 2 - np.log(std * np.sqrt(2 * np.pi))
-    want = np.sum(log_normal - np.log(1 - a64 ** 2), axis=-1)
+    want = np.sum(log_normal - np.log(1 - a64 ** 2 + squash_eps), axis=-1)
     np.testing.assert_allclose(log_prob, want, rtol=1e-4)
+
+
+def test_saturated_actions_cost_at_most_the_squash_eps_bound():
+    """Where tanh saturates (pre-tanh 30, float32 tanh = 1), the exact log-det term is
+    -log(1 - tanh(30)^2) = 2 (30 - log 2) per dimension; with squash_eps it is -log(squash_eps)."""
+    mean, log_std = jnp.full((1, 3), 30.0), jnp.full((1, 3), -20.0)
+    a, exact = tanh_gaussian_sample(mean, log_std, jax.random.key(0))
+    _, capped = tanh_gaussian_sample(mean, log_std, jax.random.key(0), 1e-6)
+    assert np.all(np.asarray(a) == 1.0)  # saturated
+    want = 3 * (2 * (30.0 - np.log(2.0)) + np.log(1e-6))  # same Gaussian part cancels
+    assert float(exact[0] - capped[0]) == pytest.approx(want, rel=1e-4)
+
+
+@pytest.mark.parametrize("init", ["lecun_normal", "glorot_uniform", "torch"])
+def test_network_init_matches_its_distribution(init):
+    """lecun_normal: weights N(0, 1/fan_in), zero biases; glorot_uniform: weights
+    U(-sqrt(6/(fan_in + fan_out)), +...), zero biases; torch (nn.Linear's default): weights and
+    biases U(-1/sqrt(fan_in), 1/sqrt(fan_in)). KS tests per layer."""
+    from scipy import stats
+    state = sac_init(jax.random.key(3), dataclasses.replace(CFG, init=init), 17, 6)
+    layers = list(state.policy_params) + [jax.tree.map(lambda x: x[0], l) for l in state.q_params]
+    for layer in layers:
+        w, b = np.asarray(layer["w"], np.float64).ravel(), np.asarray(layer["b"], np.float64)
+        fan_in, fan_out = layer["w"].shape
+        bound = 1.0 / np.sqrt(fan_in)
+        if init == "glorot_uniform":
+            g = np.sqrt(6.0 / (fan_in + fan_out))
+            assert np.abs(w).max() <= g and not b.any()
+            assert stats.kstest(w, stats.uniform(-g, 2 * g).cdf).pvalue > 1e-3
+        elif init == "torch":
+            for x in (w, b):
+                assert np.abs(x).max() <= bound
+                assert stats.kstest(x, stats.uniform(-bound, 2 * bound).cdf).pvalue > 1e-3
+        else:
+            assert stats.kstest(w, stats.norm(0, bound).cdf).pvalue > 1e-3 and not b.any()
 
 
 def _buffer(seed, count):

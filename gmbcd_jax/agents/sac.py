@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from gmbcd_jax.agents.networks import (policy_apply, policy_init, q_apply, q_init,
+from gmbcd_jax.agents.networks import (INITS, policy_apply, policy_init, q_apply, q_init,
                                        tanh_gaussian_sample)
 from gmbcd_jax.buffers import Transition
 from gmbcd_jax.validation import ConfigError, check_choice, check_number
@@ -41,6 +41,8 @@ class SACConfig:
     target_entropy: float | None = None  # None: -act_dim
     log_std_min: float = -20.0
     log_std_max: float = 2.0
+    init: str = "glorot_uniform"  # networks.INITS; the public code's (TF1 Stable Baselines) draws
+    squash_eps: float = 0.0  # 0: exact tanh log-det; Stable-Baselines3 adds 1e-6 inside the log
     updates_per_chunk: int = 32  # updates per device loop iteration, their batches drawn at once
 
     def validate(self, where: str = "sac.") -> None:
@@ -58,6 +60,8 @@ class SACConfig:
             check_number(f"{where}target_entropy", self.target_entropy)
         check_number(f"{where}log_std_min", self.log_std_min)
         check_number(f"{where}log_std_max", self.log_std_max, lo=self.log_std_min, lo_open=True)
+        check_choice(f"{where}init", self.init, INITS)
+        check_number(f"{where}squash_eps", self.squash_eps, lo=0, hi=1)
         check_number(f"{where}updates_per_chunk", self.updates_per_chunk, lo=1, integer=True)
 
     def entropy_target(self, act_dim: int) -> float:
@@ -82,8 +86,8 @@ def _optimizer(cfg: SACConfig) -> optax.GradientTransformation:
 
 def sac_init(key: jax.Array, cfg: SACConfig, obs_dim: int, act_dim: int) -> SACState:
     k_pi, k_q = jax.random.split(key)
-    policy_params = policy_init(k_pi, cfg.hidden, obs_dim, act_dim)
-    q_params = q_init(k_q, cfg.hidden, obs_dim, act_dim)
+    policy_params = policy_init(k_pi, cfg.hidden, obs_dim, act_dim, cfg.init)
+    q_params = q_init(k_q, cfg.hidden, obs_dim, act_dim, cfg.init)
     log_alpha = jnp.log(jnp.float32(cfg.init_alpha))
     opt = _optimizer(cfg)
     return SACState(policy_params=policy_params, q_params=q_params, target_q_params=q_params,
@@ -95,7 +99,7 @@ def sac_init(key: jax.Array, cfg: SACConfig, obs_dim: int, act_dim: int) -> SACS
 def sample_action(cfg: SACConfig, policy_params: list, obs: jax.Array, key: jax.Array):
     """a ~ pi(.|obs) and log pi(a|obs)."""
     mean, log_std = policy_apply(policy_params, obs, cfg.log_std_min, cfg.log_std_max)
-    return tanh_gaussian_sample(mean, log_std, key)
+    return tanh_gaussian_sample(mean, log_std, key, cfg.squash_eps)
 
 
 def select_action(cfg: SACConfig, policy_params: list, obs: jax.Array, key: jax.Array,

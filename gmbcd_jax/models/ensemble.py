@@ -92,6 +92,7 @@ class Normalizer:
 class EnsembleState:
     params: dict          # member parameters, leading axis N
     normalizer: Normalizer
+    holdout_mse: jax.Array  # [N] each member's holdout MSE at its last fit (0 before any)
 
 
 def _net(cfg: EnsembleConfig) -> GaussianMLP:
@@ -102,7 +103,8 @@ def ensemble_init(key: jax.Array, cfg: EnsembleConfig) -> EnsembleState:
     keys = jax.random.split(key, cfg.n_members)
     params = jax.vmap(lambda k: _net(cfg).init(k, jnp.zeros((1, cfg.in_dim))))(keys)
     return EnsembleState(params=params,
-                         normalizer=Normalizer(jnp.zeros(cfg.in_dim), jnp.ones(cfg.in_dim)))
+                         normalizer=Normalizer(jnp.zeros(cfg.in_dim), jnp.ones(cfg.in_dim)),
+                         holdout_mse=jnp.zeros(cfg.n_members))
 
 
 def fit_normalizer(x: jax.Array, mask: jax.Array) -> Normalizer:
@@ -144,6 +146,16 @@ def ensemble_apply(cfg: EnsembleConfig, state: EnsembleState, obs, act):
 def gaussian_nll(mean, logvar, y) -> jax.Array:
     """Per-sample Gaussian negative log-likelihood, summed over dimensions (thesis eq. 5)."""
     return 0.5 * jnp.sum((y - mean) ** 2 * jnp.exp(-logvar) + logvar + LOG_2PI, axis=-1)
+
+
+def squared_error(mean, y) -> jax.Array:
+    """Per-sample squared error of the mean, averaged over dimensions (MBPO's holdout MSE)."""
+    return jnp.mean((y - mean) ** 2, axis=-1)
+
+
+def elite_members(state: EnsembleState, n_elites: int) -> jax.Array:
+    """Indices of the n_elites members of least holdout MSE, best first."""
+    return jnp.argsort(state.holdout_mse)[:n_elites]
 
 
 def gaussian_log_prob(y, mean, var) -> jax.Array:

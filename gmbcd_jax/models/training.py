@@ -2,10 +2,12 @@
 
 MBPO-style early stopping: a holdout set drawn uniformly from the valid rows, minibatch epochs
 over each member's bootstrap resample of the other valid rows, and a stop once no member has
-improved its holdout NLL by more than `min_improvement` (relative) for `patience` epochs, or at
-`max_epochs`. As in MBPO a member's reference NLL moves only on such an improvement, so slow
-steady progress still adds up; improvements are relative to |reference| (NLL can be negative).
-Each member returns its parameters of least holdout NLL over all epochs, the warm start included.
+improved its holdout score (`stop_metric`: the Gaussian NLL, or MBPO's and MBCD's code's MSE of
+the mean) by more than `min_improvement` (relative) for `patience` epochs, or at `max_epochs`.
+As in MBPO a member's reference score moves only on such an improvement, so slow steady progress
+still adds up; improvements are relative to |reference| (NLL can be negative). Each member
+returns its parameters of least holdout score over all epochs, the warm start included, and the
+returned state carries their holdout MSE (for elites).
 An epoch visits every training row, or, past `max_epoch_rows` of them, that many uniform draws:
 bounded work per fit as D grows (the quick preset's all-data CUSUM fit; the thesis preset visits
 every row).
@@ -40,8 +42,10 @@ from flax import struct
 from gmbcd_jax.buffers import RingBuffer, Transition, recent_indices
 from gmbcd_jax.models.ensemble import (EnsembleConfig, EnsembleState, fit_normalizer,
                                        gaussian_nll, member_apply, member_apply_each,
-                                       model_inputs, model_targets)
-from gmbcd_jax.validation import ConfigError, check_number
+                                       model_inputs, model_targets, squared_error)
+from gmbcd_jax.validation import ConfigError, check_choice, check_number
+
+STOP_METRICS = ("nll", "mse")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +62,7 @@ class FitConfig:
     logvar_penalty: float = 0.01  # weight of sum(max_logvar) - sum(min_logvar)
     scan_batches: int = 16        # minibatches per static inner scan; 0 = a whole epoch
     max_epoch_rows: int = 0       # training rows an epoch visits (uniform draws past it); 0 = all
+    stop_metric: str = "nll"      # holdout score for stopping and the best parameters: STOP_METRICS
 
     def validate(self, where: str = "fit.") -> None:
         check_number(f"{where}lr", self.lr, lo=0, lo_open=True)
@@ -73,6 +78,7 @@ class FitConfig:
         check_number(f"{where}logvar_penalty", self.logvar_penalty, lo=0)
         check_number(f"{where}scan_batches", self.scan_batches, lo=0, integer=True)
         check_number(f"{where}max_epoch_rows", self.max_epoch_rows, lo=0, integer=True)
+        check_choice(f"{where}stop_metric", self.stop_metric, STOP_METRICS)
 
     def split_sizes(self, n):
         """(holdout rows, training rows) for n valid rows; works on ints and traced arrays.
@@ -89,9 +95,10 @@ class FitConfig:
 @struct.dataclass
 class FitInfo:
     epochs: jax.Array            # int32: training epochs run
-    holdout_nll: jax.Array       # [N] best holdout NLL per member (that of the returned params)
-    history: jax.Array           # [max_epochs + 1, N] holdout NLL before training and after
-                                 # each epoch (NaN past `epochs`)
+    holdout_nll: jax.Array       # [N] holdout NLL per member of the returned params
+    holdout_mse: jax.Array       # [N] holdout MSE per member of the returned params
+    history: jax.Array           # [max_epochs + 1, N] holdout score (stop_metric) before training
+                                 # and after each epoch (NaN past `epochs`)
     train_nll: jax.Array         # [N] mean minibatch NLL over the last epoch
     n_train: jax.Array           # int32: training rows
     n_holdout: jax.Array         # int32: holdout rows
@@ -184,10 +191,12 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
         x_hold, y_hold = x[hold_pos], y[hold_pos]
         hold_w = jnp.arange(hold_cap) < n_hold
 
-        def holdout_nll(params):
+        def holdout(params):
+            """[N] holdout score (stop_metric), NLL and MSE of each member."""
             mean, logvar = member_apply(ens_cfg, params, normalizer, x_hold)
-            nll = jnp.where(hold_w, gaussian_nll(mean, logvar, y_hold), 0.0)
-            return nll.sum(-1) / jnp.maximum(n_hold, 1)
+            per_row = lambda e: jnp.where(hold_w, e, 0.0).sum(-1) / jnp.maximum(n_hold, 1)
+            nll, mse = per_row(gaussian_nll(mean, logvar, y_hold)), per_row(squared_error(mean, y_hold))
+            return (nll if fit_cfg.stop_metric == "nll" else mse), nll, mse
 
         train_pos = order[jnp.minimum(n_hold + jnp.arange(train_cap), rows - 1)]
         if fit_cfg.bootstrap:
@@ -241,13 +250,14 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
                                           lambda i, carry: sgd_step(carry, (pos[i], step_w[i]))[0], carry)
             params, opt_state, nll_sum = carry
 
-            h = holdout_nll(params)
+            h, nll, mse = holdout(params)
             better = h < c["best"]
             significant = c["ref"] - h > fit_cfg.min_improvement * jnp.abs(c["ref"])
             return dict(
                 epoch=c["epoch"] + 1, params=params, opt=opt_state,
                 best_params=_select_members(better, params, c["best_params"]),
-                best=jnp.where(better, h, c["best"]), ref=jnp.where(significant, h, c["ref"]),
+                best=jnp.where(better, h, c["best"]), best_nll=jnp.where(better, nll, c["best_nll"]),
+                best_mse=jnp.where(better, mse, c["best_mse"]), ref=jnp.where(significant, h, c["ref"]),
                 since=jnp.where(significant.any(), 0, c["since"] + 1),
                 history=c["history"].at[c["epoch"] + 1].set(h),
                 train=nll_sum / jnp.maximum(n_epoch, 1))
@@ -255,14 +265,16 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
         def running(c):
             return (c["epoch"] < fit_cfg.max_epochs) & (c["since"] < fit_cfg.patience) & (n_train > 0)
 
-        h0 = holdout_nll(state.params)
+        h0, nll0, mse0 = holdout(state.params)
         init = dict(epoch=jnp.int32(0), params=state.params, opt=opt.init(state.params),
-                    best_params=state.params, best=h0, ref=h0, since=jnp.int32(0),
+                    best_params=state.params, best=h0, best_nll=nll0, best_mse=mse0, ref=h0,
+                    since=jnp.int32(0),
                     history=jnp.full((fit_cfg.max_epochs + 1, n_mem), jnp.nan).at[0].set(h0),
                     train=jnp.full(n_mem, jnp.nan))
         out = jax.lax.while_loop(running, epoch, init)
-        trained = EnsembleState(params=out["best_params"], normalizer=normalizer)
-        info = FitInfo(epochs=out["epoch"], holdout_nll=out["best"], history=out["history"],
+        trained = EnsembleState(params=out["best_params"], normalizer=normalizer, holdout_mse=out["best_mse"])
+        info = FitInfo(epochs=out["epoch"], holdout_nll=out["best_nll"], holdout_mse=out["best_mse"],
+                       history=out["history"],
                        train_nll=out["train"], n_train=n_train, n_holdout=n_hold, holdout=is_hold)
         return _select(n_train > 0, trained, state), info
 

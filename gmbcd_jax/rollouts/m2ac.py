@@ -1,7 +1,8 @@
 """Masked model rollouts, M2AC (Pan et al. 2020; thesis §5.4, Algorithm 2, eqs. 22-24).
 
 B start states are drawn with replacement from the context dataset. At each of H steps every sample
-takes a ~ pi(s), a random member n predicts (s' - s, r) ~ N(mu_n, Sigma_n), and its uncertainty is
+takes a ~ pi(s), a random member n (uniform over all N, or over the `n_elites` members of least
+holdout MSE at the last fit, as MBPO's and MBCD's code) predicts (s' - s, r) ~ N(mu_n, Sigma_n), and its uncertainty is
 u = KL(N_n || N_{-n}) against the other members' combined Gaussian. The keep_h samples with the
 smallest u enter D_sim with reward r - alpha u; all B samples continue from their s' ("non-stop").
 
@@ -28,8 +29,8 @@ import numpy as np
 
 from gmbcd_jax.agents.sac import SACConfig, select_action
 from gmbcd_jax.buffers import RingBuffer, Transition, buffer_sample
-from gmbcd_jax.models.ensemble import (EnsembleConfig, EnsembleState, ensemble_apply,
-                                       gaussian_kl, one_vs_rest)
+from gmbcd_jax.models.ensemble import (EnsembleConfig, EnsembleState, elite_members,
+                                       ensemble_apply, gaussian_kl, one_vs_rest)
 from gmbcd_jax.validation import ConfigError, check_choice, check_number
 
 KEEP_SCHEDULES = ("constant", "m2ac")
@@ -45,6 +46,7 @@ class M2ACConfig:
     penalty: float = 0.001
     keep_schedule: str = "constant"
     model_dtype: str = "float32"
+    n_elites: int = 0  # members drawn from: the n_elites of least holdout MSE; 0 = all
 
     def validate(self, where: str = "m2ac.") -> None:
         check_number(f"{where}n_starts", self.n_starts, lo=1, integer=True)
@@ -53,6 +55,7 @@ class M2ACConfig:
         check_number(f"{where}penalty", self.penalty, lo=0)
         check_choice(f"{where}keep_schedule", self.keep_schedule, KEEP_SCHEDULES)
         check_choice(f"{where}model_dtype", self.model_dtype, MODEL_DTYPES)
+        check_number(f"{where}n_elites", self.n_elites, lo=0, integer=True)
         if min(self.keep_counts) < 1:
             raise ConfigError(f"{where}keep_ratio", self.keep_ratio,
                               f"must keep at least one sample per step: keep counts "
@@ -124,6 +127,7 @@ def m2ac_rollout(ens_cfg: EnsembleConfig, m2ac_cfg: M2ACConfig, sac_cfg: SACConf
     horizon = jnp.int32(h_max) if horizon is None else jnp.clip(horizon, 1, h_max).astype(jnp.int32)
     k_start, k_steps = jax.random.split(key)
     starts = buffer_sample(data, k_start, b).obs
+    elites = elite_members(model, m2ac_cfg.n_elites) if m2ac_cfg.n_elites else None
     model = jax.tree.map(lambda x: x.astype(MODEL_DTYPES[m2ac_cfg.model_dtype]), model)
     zero_rows = jax.tree.map(lambda x: jnp.zeros((counts[0],) + x.shape[1:], x.dtype),
                              Transition(obs=starts, action=jnp.zeros((b, ens_cfg.act_dim)),
@@ -132,7 +136,10 @@ def m2ac_rollout(ens_cfg: EnsembleConfig, m2ac_cfg: M2ACConfig, sac_cfg: SACConf
     def step(obs, k):
         k_act, k_member, k_noise = jax.random.split(k, 3)
         action = select_action(sac_cfg, policy_params, obs, k_act)
-        member = jax.random.randint(k_member, (b,), 0, n)
+        if elites is None:
+            member = jax.random.randint(k_member, (b,), 0, n)
+        else:
+            member = elites[jax.random.randint(k_member, (b,), 0, m2ac_cfg.n_elites)]
         noise = jax.random.normal(k_noise, (b, d), obs.dtype)
         kept, u_kept, next_obs, u = m2ac_step(ens_cfg, model, obs, action, member, noise,
                                               counts[0], m2ac_cfg.penalty)
