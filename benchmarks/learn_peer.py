@@ -10,8 +10,9 @@ the same brax half_cheetah.xml, reward r = -|v_x - 1.5| - 0.1 ||a||^2 and 1000-s
 
 At each evaluation point (default 10K, 20K, 30K env steps) each run plays one deterministic episode
 (tanh of the policy mean) in an env of its own from one fixed start per side (`EVAL_SEED`; the two
-sides draw it with their own RNGs): its return and mean x-velocity are recorded. Results are merged into `--out` per (agent, settings, seed), with the
-machine, package versions and wall time, and the returns are printed as a markdown table.
+sides draw it with their own RNGs): its return and mean x-velocity are recorded. Results are
+merged into `--out` per (agent, settings, seed), with the machine, package versions and wall time,
+and the returns are printed as a markdown table.
 
 The reference needs `pip install -c constraints.txt -e '.[peer]'` (torch's CPU build: check with
 `pip install --dry-run` that no CUDA wheel comes); `make test` never imports it.
@@ -39,16 +40,20 @@ import numpy as np
 from benchmarks.run import set_overrides, versions
 from gmbcd_jax.config import make_config, to_dict
 from gmbcd_jax.detection.library import live_slot
+from gmbcd_jax.envs.halfcheetah import EnvConfig, EnvParams
 from gmbcd_jax.envs.schedules import builtin
 from gmbcd_jax.trainer.evaluate import evaluate_policy
 from gmbcd_jax.trainer.runner import BatchRun
 
 EVAL_SEED = 1234
 EVALS = (10_000, 20_000, 30_000)
-TARGET_VELOCITY, CTRL_COST, DT, EPISODE = 1.5, 0.1, 0.05, 1000  # the project's env defaults
+_ENV = EnvConfig()  # the project's env defaults, which the reference copies
+TARGET_VELOCITY = float(EnvParams.default().target_velocity)
+CTRL_COST, EPISODE, RESET_NOISE = _ENV.ctrl_cost, _ENV.episode_length, _ENV.reset_noise_scale
+DT = 0.05  # brax's HalfCheetah: 5 frames of the XML's 0.01 s
 SB3_SAC = dict(learning_starts=5000, train_freq=1, gradient_steps=1, batch_size=256, learning_rate=3e-4,
                gamma=0.99, tau=0.005, ent_coef="auto", policy_kwargs={"net_arch": [256, 256]})
-SB3_ENV = dict(env="HalfCheetah-v5", reset_noise_scale=0.1, dt=DT, episode=EPISODE,
+SB3_ENV = dict(env="HalfCheetah-v5", reset_noise_scale=RESET_NOISE, dt=DT, episode=EPISODE,
                xml="brax half_cheetah.xml")
 
 

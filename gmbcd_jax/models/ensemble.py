@@ -154,7 +154,10 @@ def squared_error(mean, y) -> jax.Array:
 
 
 def elite_members(state: EnsembleState, n_elites: int) -> jax.Array:
-    """Indices of the n_elites members of least holdout MSE, best first."""
+    """Indices of the n_elites members of least holdout MSE, best first; every member, in order,
+    for n_elites = 0."""
+    if not n_elites:
+        return jnp.arange(state.holdout_mse.shape[0])
     return jnp.argsort(state.holdout_mse)[:n_elites]
 
 

@@ -192,11 +192,11 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
         hold_w = jnp.arange(hold_cap) < n_hold
 
         def holdout(params):
-            """[N] holdout score (stop_metric), NLL and MSE of each member."""
+            """{"nll", "mse"}: [N] holdout NLL and MSE of each member."""
             mean, logvar = member_apply(ens_cfg, params, normalizer, x_hold)
             per_row = lambda e: jnp.where(hold_w, e, 0.0).sum(-1) / jnp.maximum(n_hold, 1)
-            nll, mse = per_row(gaussian_nll(mean, logvar, y_hold)), per_row(squared_error(mean, y_hold))
-            return (nll if fit_cfg.stop_metric == "nll" else mse), nll, mse
+            return {"nll": per_row(gaussian_nll(mean, logvar, y_hold)),
+                    "mse": per_row(squared_error(mean, y_hold))}
 
         train_pos = order[jnp.minimum(n_hold + jnp.arange(train_cap), rows - 1)]
         if fit_cfg.bootstrap:
@@ -250,14 +250,14 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
                                           lambda i, carry: sgd_step(carry, (pos[i], step_w[i]))[0], carry)
             params, opt_state, nll_sum = carry
 
-            h, nll, mse = holdout(params)
-            better = h < c["best"]
+            scores = holdout(params)
+            h = scores[fit_cfg.stop_metric]
+            better = h < c["best"][fit_cfg.stop_metric]
             significant = c["ref"] - h > fit_cfg.min_improvement * jnp.abs(c["ref"])
             return dict(
                 epoch=c["epoch"] + 1, params=params, opt=opt_state,
                 best_params=_select_members(better, params, c["best_params"]),
-                best=jnp.where(better, h, c["best"]), best_nll=jnp.where(better, nll, c["best_nll"]),
-                best_mse=jnp.where(better, mse, c["best_mse"]), ref=jnp.where(significant, h, c["ref"]),
+                best=_select(better, scores, c["best"]), ref=jnp.where(significant, h, c["ref"]),
                 since=jnp.where(significant.any(), 0, c["since"] + 1),
                 history=c["history"].at[c["epoch"] + 1].set(h),
                 train=nll_sum / jnp.maximum(n_epoch, 1))
@@ -265,17 +265,18 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
         def running(c):
             return (c["epoch"] < fit_cfg.max_epochs) & (c["since"] < fit_cfg.patience) & (n_train > 0)
 
-        h0, nll0, mse0 = holdout(state.params)
+        scores0 = holdout(state.params)
+        h0 = scores0[fit_cfg.stop_metric]
         init = dict(epoch=jnp.int32(0), params=state.params, opt=opt.init(state.params),
-                    best_params=state.params, best=h0, best_nll=nll0, best_mse=mse0, ref=h0,
-                    since=jnp.int32(0),
+                    best_params=state.params, best=scores0, ref=h0, since=jnp.int32(0),
                     history=jnp.full((fit_cfg.max_epochs + 1, n_mem), jnp.nan).at[0].set(h0),
                     train=jnp.full(n_mem, jnp.nan))
         out = jax.lax.while_loop(running, epoch, init)
-        trained = EnsembleState(params=out["best_params"], normalizer=normalizer, holdout_mse=out["best_mse"])
-        info = FitInfo(epochs=out["epoch"], holdout_nll=out["best_nll"], holdout_mse=out["best_mse"],
-                       history=out["history"],
-                       train_nll=out["train"], n_train=n_train, n_holdout=n_hold, holdout=is_hold)
+        best = out["best"]
+        trained = EnsembleState(params=out["best_params"], normalizer=normalizer, holdout_mse=best["mse"])
+        info = FitInfo(epochs=out["epoch"], holdout_nll=best["nll"], holdout_mse=best["mse"],
+                       history=out["history"], train_nll=out["train"], n_train=n_train,
+                       n_holdout=n_hold, holdout=is_hold)
         return _select(n_train > 0, trained, state), info
 
     return fit

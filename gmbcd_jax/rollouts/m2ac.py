@@ -2,9 +2,10 @@
 
 B start states are drawn with replacement from the context dataset. At each of H steps every sample
 takes a ~ pi(s), a random member n (uniform over all N, or over the `n_elites` members of least
-holdout MSE at the last fit, as MBPO's and MBCD's code) predicts (s' - s, r) ~ N(mu_n, Sigma_n), and its uncertainty is
-u = KL(N_n || N_{-n}) against the other members' combined Gaussian. The keep_h samples with the
-smallest u enter D_sim with reward r - alpha u; all B samples continue from their s' ("non-stop").
+holdout MSE at the last fit, as MBPO's and MBCD's code) predicts (s' - s, r) ~ N(mu_n, Sigma_n),
+and its uncertainty is u = KL(N_n || N_{-n}) against the other members' combined Gaussian. The
+keep_h samples with the smallest u enter D_sim with reward r - alpha u; all B samples continue from
+their s' ("non-stop").
 
 Keep schedules (static, so shapes are too):
 - "constant": keep_h = floor(w B) at every step (the thesis).
@@ -122,12 +123,12 @@ def m2ac_rollout(ens_cfg: EnsembleConfig, m2ac_cfg: M2ACConfig, sac_cfg: SACConf
     prefix), the mean u over all samples of the steps taken, the mean u over kept samples and the
     mean (penalised) reward of the kept samples.
     """
-    b, n, d, h_max = m2ac_cfg.n_starts, ens_cfg.n_members, ens_cfg.out_dim, m2ac_cfg.horizon
+    b, d, h_max = m2ac_cfg.n_starts, ens_cfg.out_dim, m2ac_cfg.horizon
     counts = m2ac_cfg.keep_counts
     horizon = jnp.int32(h_max) if horizon is None else jnp.clip(horizon, 1, h_max).astype(jnp.int32)
     k_start, k_steps = jax.random.split(key)
     starts = buffer_sample(data, k_start, b).obs
-    elites = elite_members(model, m2ac_cfg.n_elites) if m2ac_cfg.n_elites else None
+    members = elite_members(model, m2ac_cfg.n_elites)
     model = jax.tree.map(lambda x: x.astype(MODEL_DTYPES[m2ac_cfg.model_dtype]), model)
     zero_rows = jax.tree.map(lambda x: jnp.zeros((counts[0],) + x.shape[1:], x.dtype),
                              Transition(obs=starts, action=jnp.zeros((b, ens_cfg.act_dim)),
@@ -136,10 +137,7 @@ def m2ac_rollout(ens_cfg: EnsembleConfig, m2ac_cfg: M2ACConfig, sac_cfg: SACConf
     def step(obs, k):
         k_act, k_member, k_noise = jax.random.split(k, 3)
         action = select_action(sac_cfg, policy_params, obs, k_act)
-        if elites is None:
-            member = jax.random.randint(k_member, (b,), 0, n)
-        else:
-            member = elites[jax.random.randint(k_member, (b,), 0, m2ac_cfg.n_elites)]
+        member = members[jax.random.randint(k_member, (b,), 0, members.shape[0])]
         noise = jax.random.normal(k_noise, (b, d), obs.dtype)
         kept, u_kept, next_obs, u = m2ac_step(ens_cfg, model, obs, action, member, noise,
                                               counts[0], m2ac_cfg.penalty)

@@ -58,12 +58,12 @@ class Checkpointer:
         """(episode, state) of the newest checkpoint that reads back whole and finite-shaped; the
         corrupted newer ones are reported and moved aside (`<episode>.unusable`), so that the run
         can write those episodes again."""
-        errors = []
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, to_saveable(like))
+        errors, saveable = [], to_saveable(like)
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, saveable)
         for episode in reversed(self.steps()):
             try:
                 raw = self._mngr.restore(episode, args=ocp.args.StandardRestore(abstract))
-                _check_like(raw, to_saveable(like))
+                _check_like(raw, saveable)
             except Exception as e:
                 errors.append(f"episode {episode}: {type(e).__name__}: {''.join(str(e).splitlines()[:1])}")
                 print(f"[gmbcd_jax] checkpoint of episode {episode} in {self.directory} is unusable "
