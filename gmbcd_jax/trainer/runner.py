@@ -163,6 +163,7 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
     bar = tqdm(total=cfg.total_steps, initial=start * ep_len, unit="step", disable=not progress,
                desc=f"{label} x{n_runs}", dynamic_ncols=True)
     episode, chunks = start, 0
+    timing = TimingLog(os.path.join(out_dir, "timing.csv"), n_runs, ep_len, fresh=start == 0)
     try:
         while episode < total and (max_chunks is None or chunks < max_chunks):
             n = min(cfg.chunk_episodes, total - episode)
@@ -175,6 +176,7 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
             episode += n
             chunks += 1
             ckpt.save(episode, state)
+            timing.append(episode, elapsed)
             bar.set_postfix_str(f"{n * ep_len * n_runs / elapsed:,.0f} env steps/s over {n_runs} runs")
             bar.update(n * ep_len)
     finally:
@@ -195,6 +197,23 @@ def _raise_on_fault(m: EpisodeMetrics, seeds, ep_len: int, label: str, ckpt: Che
         f"{label}: NaN/Inf in {comps} for seed {seeds[r]} during env steps {t_end - ep_len}-{t_end} "
         f"(episode {int(m.episode[r, e])}); the run stopped; last good checkpoint: "
         + (f"episode {good[-1]} in {ckpt.directory}" if good else "none"))
+
+
+class TimingLog:
+    """timing.csv: the wall time of each chunk (the first of a process includes its compile) and
+    since the run's start, for runs-per-minute figures measured to any step."""
+    HEADER = ["episodes", "env_steps", "runs", "chunk_s", "since_start_s"]
+
+    def __init__(self, path: str, n_runs: int, ep_len: int, fresh: bool):
+        self.path, self.n_runs, self.ep_len, self.t0 = path, n_runs, ep_len, time.perf_counter()
+        if fresh or not os.path.exists(path):
+            with open(path, "w", newline="") as f:
+                csv.writer(f).writerow(self.HEADER)
+
+    def append(self, episodes: int, chunk_s: float) -> None:
+        with open(self.path, "a", newline="") as f:
+            csv.writer(f).writerow([episodes, episodes * self.ep_len, self.n_runs, f"{chunk_s:.3f}",
+                                    f"{time.perf_counter() - self.t0:.3f}"])
 
 
 class MetricsWriter:
