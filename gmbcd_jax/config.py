@@ -31,24 +31,32 @@ CLOCKS = ("global", "context")
 
 @dataclasses.dataclass(frozen=True)
 class ScheduleConfig:
-    """When the players move (public-code schedule values).
+    """When the players move (Appendix B's F 10 -> 500 and eta 20 -> 2, at the public code's steps).
 
-    Every F steps: the model player's best response, M2AC rollouts (once the context has
-    `rollout_start` samples; SAC trains on real data before) and eta * F SAC steps (once the
-    context holds `learning_starts` samples). The run acts uniformly at random for its first
-    `random_steps` env steps (public code: a new context acts with the copied policy at once).
-    F = f_values[i] while the live context's own step counter is below f_bounds[i] (the last
-    value after); likewise eta.
+    Every F steps: the model player's best response, M2AC rollouts (once the context's schedule
+    counter reaches `rollout_start`; SAC trains on real data before) and eta * F SAC steps. No
+    rollout-model fit, rollout or SAC step happens before the live context holds `learning_starts`
+    real samples. The run acts uniformly at random for its first `random_steps` env steps (public
+    code: a new context acts with the copied policy at once).
+    F = f_values[i] while the live context's schedule counter is below f_bounds[i] (the last value
+    after); likewise eta and the horizon ramp. The counter is the context's real samples plus
+    its start: 0 for the first context, `new_context_steps` for a context a detection creates
+    (the public Game-MBCD code's 5000: a new context continues the copied rollout model's
+    rollouts and the schedule where they stood, the thesis's "continuity in case of drifts").
+    train_on_recall: a switch to a known context trains (fit, rollouts, SAC) at once, as MBCD's
+      code does, instead of waiting for the next period with D_sim emptied.
     clock: "global" trains when the run's step count t is a multiple of F (thesis Algorithms
       2-4, `t mod F = 0`), so runs whose live contexts share an F train at the same steps and a
       batch of seeds stays in step after context switches; "context" trains once the live
       context has collected F samples since its last training.
     """
-    f_bounds: Sequence[int] = (250, 5000, 20000, 40000, 60000)
-    f_values: Sequence[int] = (10, 100, 175, 250, 500, 2000)
-    eta_bounds: Sequence[int] = (5000, 20000)
-    eta_values: Sequence[float] = (20, 15, 10)
+    f_bounds: Sequence[int] = (250, 5000, 20000, 40000)
+    f_values: Sequence[int] = (10, 100, 175, 250, 500)
+    eta_bounds: Sequence[int] = (5000, 20000, 40000)
+    eta_values: Sequence[float] = (20, 15, 10, 2)
     rollout_start: int = 5000
+    new_context_steps: int = 5000  # schedule counter of a context a detection creates
+    train_on_recall: bool = False
     learning_starts: int = 256   # public code: no SAC update before the context holds this many
     random_steps: int = 256      # uniform random actions for the run's first steps
     # M2AC horizon over the context's samples: 1 up to m2ac.horizon linearly from the first bound to
@@ -75,6 +83,9 @@ class ScheduleConfig:
         for i, v in enumerate(self.eta_values):
             check_number(f"{where}eta_values[{i}]", v, lo=0)
         check_number(f"{where}rollout_start", self.rollout_start, lo=1, integer=True)
+        check_number(f"{where}new_context_steps", self.new_context_steps, lo=0, integer=True)
+        if not isinstance(self.train_on_recall, bool):
+            raise ConfigError(f"{where}train_on_recall", self.train_on_recall, "must be true or false")
         check_number(f"{where}learning_starts", self.learning_starts, lo=0, integer=True)
         check_number(f"{where}random_steps", self.random_steps, lo=0, integer=True)
         check_number(f"{where}sac_every", self.sac_every, lo=0, integer=True)
@@ -100,6 +111,8 @@ class Config:
     max_events: int = 64             # detection events kept (later ones are counted, not stored)
     record_start: int = 0            # real transitions [record_start, record_start+record_length)
     record_length: int = 0           # are kept for the Figure-4 log-likelihood study
+    trace_detection: bool = False    # per-step detector evidence in EpisodeMetrics.trace (benchmarks)
+    eval_every: int = 5              # a deterministic evaluation episode every this many episodes (0: none)
     env: EnvConfig = EnvConfig()
     model: EnsembleConfig = EnsembleConfig()
     fit: FitConfig = FitConfig()
@@ -148,6 +161,9 @@ class Config:
         check_number("max_events", self.max_events, lo=1, integer=True)
         check_number("record_start", self.record_start, lo=0, integer=True)
         check_number("record_length", self.record_length, lo=0, integer=True)
+        check_number("eval_every", self.eval_every, lo=0, integer=True)
+        if not isinstance(self.trace_detection, bool):
+            raise ConfigError("trace_detection", self.trace_detection, "must be true or false")
         self.sac.validate("sac.")
         self.schedule.validate("schedule.")
         if self.uses_models:
@@ -169,12 +185,14 @@ ALGORITHM_DEFAULTS: dict[str, dict] = {
     "game_mbcd": {},
     # MBCD's own code (docs/ALGORITHMS.md): one all-data model, 1-step unmasked rollouts from its
     # 2 elites, 20 SAC steps every env step on model data only, its F schedule and D_sim size, a
-    # 10% holdout, stopping on the holdout MSE.
+    # 10% holdout; a new context's counter at 0 (its fresh model rolls out once it holds
+    # rollout_start samples), a recall trains at once.
     "mbcd": {"m2ac": {"horizon": 1, "keep_ratio": 1.0, "penalty": 0.0, "n_elites": 2},
-             "fit": {"holdout_ratio": 0.1, "stop_metric": "mse"},
+             "fit": {"holdout_ratio": 0.1},
              "schedule": {"f_bounds": [250, 5000, 40000, 60000], "f_values": [10, 100, 250, 5000, 2000],
                           "eta_bounds": [], "eta_values": [20], "sac_every": 1, "real_ratio": 0.0,
-                          "horizon_ramp": [0, 0], "sim_capacity": 400_000}},
+                          "horizon_ramp": [0, 0], "sim_capacity": 400_000, "new_context_steps": 0,
+                          "train_on_recall": True}},
     "pal": {"m2ac": {"horizon": 1, "keep_ratio": 1.0, "penalty": 0.0},
             "schedule": {"eta_bounds": [], "eta_values": [2], "horizon_ramp": [0, 0]}},
     # Stable-Baselines3's SAC: one update every env step after 5000 uniform random steps.
@@ -238,7 +256,8 @@ def _adapt_algorithm(algorithm: str, preset: str) -> dict:
     d = copy.deepcopy(ALGORITHM_DEFAULTS[algorithm])
     sched = d.setdefault("schedule", {})
     if preset == "tiny":  # keep the tiny schedule's step sizes
-        d["schedule"] = {k: v for k, v in sched.items() if k in ("real_ratio", "horizon_ramp")}
+        d["schedule"] = {k: v for k, v in sched.items()
+                         if k in ("real_ratio", "horizon_ramp", "new_context_steps", "train_on_recall")}
     elif preset == "quick" and algorithm != "sac":
         sched.pop("sim_capacity", None)  # the preset's, sized to its smaller rollouts
         f, eta = (sched.get(k, getattr(ScheduleConfig, k)) for k in ("f_values", "eta_values"))

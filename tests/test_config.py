@@ -80,5 +80,14 @@ def test_presets_resolve_for_every_algorithm():
             thesis.sac.lr, thesis.sac.gamma) == (5, (200,) * 4, 100000, 10, 0.5, 0.001, 4096, 100.0, 3e-4, 0.99)
     mbcd = make_config("mbcd")
     assert mbcd.m2ac.horizon == 1 and mbcd.m2ac.keep_ratio == 1.0 and tuple(mbcd.schedule.eta_values) == (20,)
-    assert (mbcd.m2ac.n_elites, mbcd.fit.stop_metric) == (2, "mse")  # MBCD's code: 2 elites, MSE
-    assert (thesis.m2ac.n_elites, thesis.fit.stop_metric) == (0, "nll")
+    assert (mbcd.m2ac.n_elites, thesis.m2ac.n_elites) == (2, 0)  # MBCD's code: its 2 elites
+    # every model-based algorithm's fits stop on the holdout MSE (both public codes), at every preset
+    assert {make_config(a, p).fit.stop_metric for a in ("game_mbcd", "mbcd", "pal")
+            for p in ("thesis", "quick", "tiny")} == {"mse"}
+    # Appendix B's F 10 -> 500 and eta 20 -> 2 at the public code's bounds; a new context's schedule
+    # counter starts at 5000 (Game-MBCD's code), MBCD's at 0, and MBCD trains at once on a recall
+    s = thesis.schedule
+    assert (s.f_values[0], s.f_values[-1], s.eta_values[0], s.eta_values[-1]) == (10, 500, 20, 2)
+    assert (s.new_context_steps, s.train_on_recall) == (5000, False)
+    assert (mbcd.schedule.new_context_steps, mbcd.schedule.train_on_recall) == (0, True)
+    assert (thesis.sac.alpha_loss, thesis.env.ctrl_cost_on) == ("log_alpha", "applied")

@@ -8,7 +8,7 @@ import pytest
 
 from gmbcd_jax.buffers import Transition, buffer_add_batch
 from gmbcd_jax.detection import (CusumConfig, context_log_likelihoods, cusum_update, detect_step,
-                                 library_init, live_slot, new_hypothesis_log_prob,
+                                 evidence, library_init, live_slot, new_hypothesis_blocks,
                                  record_transition, set_live_fields, set_live_slot, slot_init,
                                  switch_context)
 from gmbcd_jax.models.ensemble import (EnsembleConfig, EnsembleState, Normalizer, ensemble_init,
@@ -47,7 +47,8 @@ def random_ensemble(seed, scale=0.5):
     p["min_logvar"] = jnp.full_like(p["min_logvar"], -10.0)
     return EnsembleState(params=params, normalizer=Normalizer(
         jnp.asarray(rng.standard_normal(TINY.in_dim), jnp.float32),
-        jnp.asarray(rng.uniform(0.5, 2.0, TINY.in_dim), jnp.float32)), holdout_mse=jnp.zeros(TINY.n_members))
+        jnp.asarray(rng.uniform(0.5, 2.0, TINY.in_dim), jnp.float32)), holdout_mse=jnp.zeros(TINY.n_members),
+        calibration=jnp.ones(TINY.out_dim))
 
 
 def constant_ensemble(seed, mean, spread=0.0):
@@ -141,7 +142,9 @@ def test_config_validation():
     CusumConfig().validate()
     for field, value in [("h", 0.0), ("delta", -1.0), ("new_mode", "sigma"), ("min_steps", 1.5),
                          ("disagreement_gate", 0.0), ("density_floor", -1e-8), ("n_drop", -1),
-                         ("full_library", "lru"), ("k_max", 1), ("new_shift", "reward")]:
+                         ("full_library", "lru"), ("k_max", 1), ("new_shift", "reward"),
+                         ("calibration", "on"), ("new_cost", -1.0), ("recall_cost", -2.0), ("llr_clip", -0.5),
+                         ("oracle", 1)]:
         with pytest.raises(ConfigError) as err:
             CusumConfig(**{field: value}).validate("cusum.")
         assert err.value.field == f"cusum.{field}"
@@ -169,18 +172,23 @@ def _np_new(y, mu, var, delta=2.0, new_mode="std", new_shift="per_block"):
     return np.logaddexp.reduce([np.where(m, shifted, live).sum() for m in masks]) - np.log(len(masks))
 
 
-@pytest.mark.parametrize("new_mode,new_shift", [("std", "joint"), ("var", "joint"), ("std", "per_block"),
-                                                ("var", "per_block")])
-def test_context_log_likelihoods_match_numpy(new_mode, new_shift):
+@pytest.mark.parametrize("new_mode,new_shift,calibration", [
+    ("std", "joint", "off"), ("var", "joint", "off"), ("std", "per_block", "off"), ("var", "per_block", "off"),
+    ("std", "per_block", "inflate"), ("var", "joint", "full")])
+def test_context_log_likelihoods_match_numpy(new_mode, new_shift, calibration):
     """The public MBCD code's statistic: combined Gaussian with 1e-6 added to its variance, the
     "new" Gaussian centred delta * scale from Y (on every output, or per block mixed with the live
     model's), both as log(p + 1e-8); the gate's disagreement is the norm of the member means'
-    standard deviations."""
+    standard deviations. With calibration, each context's variance is first scaled by its
+    ensemble's holdout calibration (only where above 1 for "inflate")."""
     k_max, z, delta = 3, 1, 2.0
-    ens = [random_ensemble(10 + k) for k in range(k_max)]
+    rng = np.random.default_rng(3)
+    calib = rng.uniform(0.3, 4.0, (k_max, D))
+    ens = [random_ensemble(10 + k).replace(calibration=jnp.asarray(calib[k], jnp.float32)) for k in range(k_max)]
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *ens)
     tr = stream_from(constant_ensemble(0, 0.3), 4, 6)
-    params = CusumConfig(delta=delta, new_mode=new_mode, new_shift=new_shift).params()
+    params = CusumConfig(delta=delta, new_mode=new_mode, new_shift=new_shift, calibration=calibration).params()
+    scale = {"off": np.ones_like(calib), "inflate": np.maximum(calib, 1.0), "full": calib}[calibration]
     lk, ln, dis = jax.jit(jax.vmap(
         lambda o, a, r, n: context_log_likelihoods(TINY, stacked, o, a, r, n, z, params)))(
         tr.obs, tr.action, tr.reward, tr.next_obs)
@@ -191,7 +199,7 @@ def test_context_log_likelihoods_match_numpy(new_mode, new_shift):
         y = np.concatenate([nxt - obs, [rew]])
         for k in range(k_max):
             mu, var, means = np_combined(ens[k], obs, act)
-            var = var + 1e-6
+            var = (var + 1e-6) * scale[k]
             np.testing.assert_allclose(lk[i, k], _np_floored(_np_logn(y, mu, var)), rtol=1e-4, atol=1e-4)
             if k == z:
                 ref_new = _np_floored(_np_new(y, mu, var, delta, new_mode, new_shift))
@@ -216,6 +224,16 @@ def test_cusum_update_by_hand():
     np.testing.assert_array_equal(W3, 0.0)
     W4, sw, tgt = cusum_update(W0, lk, jnp.float32(4.0), active, 0, True, params)
     assert sw and tgt == 3  # 0.5 + 5 > 3: "new"
+    # "new" pays new_cost per step, every known context recall_cost; every ratio is clipped to +-llr_clip
+    W5, sw, _ = cusum_update(W0, lk, jnp.float32(4.0), active, 0, True, params.replace(new_cost=jnp.float32(3.0)))
+    np.testing.assert_allclose(W5, [0.0, 1.5, 0.0, 2.5])  # 0.5 + 5 - 3
+    assert not sw
+    W7, sw, _ = cusum_update(W0, lk, ln, active, 0, True, params.replace(recall_cost=jnp.float32(0.25)))
+    np.testing.assert_allclose(W7, [0.0, 1.25, 0.0, 0.0])  # 1 + 0.5 - 0.25; "new" pays none
+    W6, sw, _ = cusum_update(W0, jnp.array([-1.0, -3.0, 9.0]), jnp.float32(4.0), active, 0, True,
+                             params.replace(llr_clip=jnp.float32(1.5)))
+    np.testing.assert_allclose(W6, [0.0, 0.0, 0.0, 2.0])  # max(0, 1 - 1.5), 0.5 + min(5, 1.5)
+    assert not sw
 
 
 def _alarms(new, ys, means, hs, params):
@@ -227,7 +245,8 @@ def _alarms(new, ys, means, hs, params):
     def body(carry, y):
         W, n_known, n_new, first, t = carry
         lk = gaussian_log_prob(y, means, 1.0)
-        ln = new_hypothesis_log_prob(y, 1.0, params.delta, params.new_mode) if new else -jnp.inf
+        unit = evidence(y, means[0], jnp.ones_like(y))
+        ln = new_hypothesis_blocks(unit, params.delta, params.new_mode).sum() if new else -jnp.inf
         W, sw, tgt = jax.vmap(lambda W, h: cusum_update(W, lk, ln, active, 0, True,
                                                         params.replace(h=h)))(W, hs)
         first = jnp.where((first == 0) & sw, t + 1, first)

@@ -68,7 +68,9 @@ def test_reward_matches_formula(env):
     _, reward, qpos, qpos_prev = _rollout(jax.random.key(2), acts, params)
     qpos, qpos_prev, a = (np.asarray(x, np.float64) for x in (qpos, qpos_prev, acts))
     v = (qpos[:, 0] - qpos_prev[:, 0]) / 0.05
-    expected = -np.abs(v - 2.0) - 0.1 * (a ** 2).sum(-1)
+    applied = a.copy()
+    applied[:, list(CFG.leg_actuators)] *= 0.5  # the default charges the action the actuators get
+    expected = -np.abs(v - 2.0) - 0.1 * (applied ** 2).sum(-1)
     np.testing.assert_allclose(np.asarray(reward), expected, rtol=1e-4, atol=1e-4)
 
 

@@ -100,7 +100,8 @@ def test_log_likelihood_matches_numpy_network():
     state = jax.jit(ensemble_init, static_argnums=1)(jax.random.key(0), cfg)
     with jax.enable_x64(True):
         state = EnsembleState(jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), state.params),
-                              Normalizer(jnp.asarray(norm_mean), jnp.asarray(norm_std)), state.holdout_mse)
+                              Normalizer(jnp.asarray(norm_mean), jnp.asarray(norm_std)), state.holdout_mse,
+                              state.calibration)
         ll = jax.jit(lambda *a: log_likelihood(cfg, *a))(
             state, *map(jnp.asarray, (obs, act, reward, next_obs)))
     x = np.concatenate([obs, act], -1)
@@ -205,7 +206,7 @@ def test_d_sub_of_partly_filled_buffer_masks_missing_rows():
 # ---------------------------------------------------------------- training to convergence
 
 CFG = EnsembleConfig(obs_dim=1, act_dim=1, n_members=3, hidden=(32, 32))
-FIT_CFG = FitConfig(lr=3e-3, batch_size=32, max_epochs=300)
+FIT_CFG = FitConfig(lr=3e-3, batch_size=32, max_epochs=300, stop_metric="nll")  # "mse": below
 ROWS = 1000
 SIGMA = np.array([0.1, 0.1])         # noise std of Δs and r
 ENTROPY = float(np.sum(0.5 * np.log(2 * np.pi * np.e * SIGMA ** 2)))
@@ -289,6 +290,13 @@ def test_converges_to_noise_entropy_stops_early_and_returns_best(fit, data, init
     mse = [np_mse(state, n, hold).mean() for n in range(CFG.n_members)]
     np.testing.assert_allclose(info.holdout_mse, mse, rtol=1e-4)
     np.testing.assert_array_equal(state.holdout_mse, info.holdout_mse)  # what elites rank by
+    # the combined Gaussian's calibration: per output, the holdout mean of (y - mu)^2 / var; a
+    # converged fit of Gaussian noise is near 1
+    outs = [np_member_on(state, n, hold) for n in range(CFG.n_members)]
+    mu, var = np_combine(np.stack([o[0] for o in outs]), np.exp(np.stack([o[1] for o in outs])))
+    calibration = ((outs[0][2] - mu) ** 2 / (var + 1e-6)).mean(0)
+    np.testing.assert_allclose(state.calibration, calibration, rtol=1e-3)
+    assert np.all((calibration > 0.7) & (calibration < 1.3)), calibration
     # normaliser refit on the training rows only
     train = ~np.asarray(info.holdout)
     x = np.concatenate([data.obs, data.action], -1)[train].astype(np.float64)

@@ -1,4 +1,6 @@
 """The end-to-end trainer on the tiny preset (Algorithm 4, baselines, schedule, vmap, resume)."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,12 +17,13 @@ EP = 100  # tiny preset episode length
 # the first 1000 steps after min_steps are a stationary stretch as long as the changed one.
 # These 32 x 32 models are too uncertain for the public code's gate and floor: their members'
 # spread is above 0.5 once the change moves the states, and their variance puts the "new"
-# Gaussian's density below 1e-8, so neither is used here. With the per-block "new" hypothesis
-# (cusum.new_shift) and h = 100, seeds 0-1 detected the jump after 3 and 5 steps and recalled
-# context 0 after 5 and 4, while max W stayed below 20 in the stationary stretch.
+# Gaussian's density below 1e-8, so neither is used here. RECALL_SEEDS run with the defaults
+# (per-block "new" hypothesis, recall_cost), JOINT_SEEDS in the same batch with the public code's
+# joint "new" hypothesis, which does not see this reward change within DELAY steps.
 RECUR = [{"duration": 1700}, {"duration": 1000, "target_velocity": 3.0},
          {"duration": 1000, "target_velocity": 1.5}]
 JUMP, BACK, DELAY = 1700, 2700, 20  # change points and the detection delay allowed
+RECALL_SEEDS, JOINT_SEEDS = (0, 1, 2, 3), (0, 1)
 DETECT = {"total_steps": 3700, "chunk_episodes": 5,
           "model": {"hidden": [32, 32]}, "fit": {"max_epochs": 30},
           "m2ac": {"n_starts": 256},
@@ -36,29 +39,49 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
+def _joint_for_last(n_joint):
+    """tune for runner.run: the last n_joint runs use new_shift = joint (a traced flag)."""
+    def tune(p):
+        per_block = p.cusum.per_block.at[-n_joint:].set(False)
+        return p.replace(cusum=p.cusum.replace(per_block=per_block))
+    return tune
+
+
 @pytest.fixture(scope="module")
 def recur_run(tmp_path_factory):
     cfg = make_config("game_mbcd", "tiny", DETECT)
     out = tmp_path_factory.mktemp("recur")
-    res = runner.run(cfg, schedules.from_contexts(RECUR), [0, 1], str(out), progress=False)
-    return cfg, res, out
+    dirs = [str(out / "per_block")] * len(RECALL_SEEDS) + [str(out / "joint")] * len(JOINT_SEEDS)
+    res = runner.run(cfg, schedules.from_contexts(RECUR), RECALL_SEEDS + JOINT_SEEDS, str(out),
+                     progress=False, run_dirs=dirs, tune=_joint_for_last(len(JOINT_SEEDS)))
+    return cfg, res, out / "per_block"
+
+
+def _switches(out, seed):
+    return [e for e in _rows(out / "events.csv") if e["seed"] == str(seed) and e["full"] == "0"]
 
 
 def test_game_mbcd_detects_the_change_and_recalls_context_0(recur_run):
-    """A target-velocity jump opens a new context within DELAY steps, the jump back recalls context
-    0 within DELAY steps, and the stationary stretch before (as long, gate open) raises no alarm."""
+    """On every seed, a target-velocity jump opens a new context within DELAY steps, the jump back
+    recalls context 0 within DELAY steps and it holds: no other switch, so no false alarm in the
+    stationary stretch before (as long, gate open) nor among the two contexts after the recall."""
     cfg, res, out = recur_run
-    events = _rows(out / "events.csv")
-    for seed in ("0", "1"):
-        ev = [e for e in events if e["seed"] == seed and e["full"] == "0"]
-        assert ev, f"seed {seed}: no context switch"
-        first = ev[0]
-        assert JUMP <= int(first["step"]) < JUMP + DELAY and first["was_new"] == "1" and first["target"] == "1"
-        back = [e for e in ev if int(e["step"]) >= BACK]
-        assert back and back[0]["target"] == "0" and back[0]["was_new"] == "0"
-        assert int(back[0]["step"]) < BACK + DELAY
-        assert [int(e["step"]) for e in ev] == [int(first["step"]), int(back[0]["step"])]  # no other
-    assert np.asarray(res.state.lib.n_contexts).tolist() == [2, 2]
+    for seed in RECALL_SEEDS:
+        got = [(int(e["step"]), int(e["target"]), int(e["was_new"])) for e in _switches(out, seed)]
+        assert len(got) == 2, f"seed {seed}: switches {got}"
+        (t1, k1, new1), (t2, k2, new2) = got
+        assert JUMP <= t1 < JUMP + DELAY and (k1, new1) == (1, 1), f"seed {seed}: {got}"
+        assert BACK <= t2 < BACK + DELAY and (k2, new2) == (0, 0), f"seed {seed}: {got}"
+    assert np.asarray(res.state.lib.n_contexts)[:len(RECALL_SEEDS)].tolist() == [2] * len(RECALL_SEEDS)
+
+
+def test_joint_new_hypothesis_misses_the_reward_change(recur_run):
+    """The same runs under the public code's joint "new" hypothesis (same batch, same models until
+    the jump): a change of the reward alone is not detected within DELAY steps."""
+    cfg, res, out = recur_run
+    for seed in JOINT_SEEDS:
+        early = [e for e in _switches(out.parent / "joint", seed) if JUMP <= int(e["step"]) < JUMP + DELAY]
+        assert not early, f"joint seed {seed}: {early}"
 
 
 def test_warm_up_horizon_ramp_and_sim_rows_follow_the_schedule(recur_run):
@@ -79,16 +102,19 @@ def test_warm_up_horizon_ramp_and_sim_rows_follow_the_schedule(recur_run):
         want = [round(eta * f) * sum(1 for t in train_steps if e * EP < t <= (e + 1) * EP and t >= start)
                 for e in range(n_ep)]
         assert np.asarray(m.n_sac_updates[r]).tolist() == want
-    # horizon: floor(1 + (n - a) / (b - a) * (H - 1)) clipped to [1, H], from rollout_start on
+    # horizon: floor(1 + (n - a) / (b - a) * (H - 1)) clipped to [1, H], from rollout_start on,
+    # once the context holds learning_starts samples
     (a, b), h_max = s.horizon_ramp, cfg.m2ac.horizon
-    h = {t: int(np.clip(np.floor(1 + (t - a) / (b - a) * (h_max - 1)), 1, h_max))
-         for t in train_steps if t >= s.rollout_start}
-    assert set(h.values()) == {1, h_max}                              # the ramp really ramps here
-    for e in range(n_ep):
-        hs = [v for t, v in h.items() if e * EP < t <= (e + 1) * EP]
-        np.testing.assert_allclose(np.asarray(m.horizon[:, e]), np.mean(hs) if hs else 0.0)
-    rows = sum(sum(cfg.m2ac.keep_counts[:v]) for v in h.values())
-    np.testing.assert_array_equal(np.asarray(state.sim.count), min(rows, s.sim_capacity))
+    for r, start in enumerate(starts):
+        h = {t: int(np.clip(np.floor(1 + (t - a) / (b - a) * (h_max - 1)), 1, h_max))
+             for t in train_steps if t >= s.rollout_start and t >= start}
+        assert set(h.values()) == {1, h_max}                          # the ramp really ramps here
+        for e in range(n_ep):
+            hs = [v for t, v in h.items() if e * EP < t <= (e + 1) * EP]
+            np.testing.assert_allclose(np.asarray(m.horizon[r, e]), np.mean(hs) if hs else 0.0)
+        rows = sum(sum(cfg.m2ac.keep_counts[:v]) for v in h.values())
+        np.testing.assert_array_equal(np.asarray(state.sim.count[r]), min(rows, s.sim_capacity))
+    assert np.asarray(m.n_rollouts[0]).sum() < np.asarray(m.n_rollouts[1]).sum()  # run 0 waited
     # actions: the same uniform draws before random_steps whatever the policy, the policies after
     actions = np.asarray(state.lib.slots.data.data.action[:, 0, :n_ep * EP])   # [runs, t, act]
     early, late = actions[:, :s.random_steps], actions[:, max(starts) + 1:]
@@ -100,24 +126,25 @@ def test_warm_up_horizon_ramp_and_sim_rows_follow_the_schedule(recur_run):
 def test_metrics_are_finite_and_work_follows_the_schedule(recur_run):
     cfg, res, out = recur_run
     rows = _rows(out / "episodes.csv")
-    assert len(rows) == 2 * cfg.n_episodes
+    assert len(rows) == len(RECALL_SEEDS) * cfg.n_episodes
     for r in rows:
+        evaluated = (int(r["episode"]) + 1) % cfg.eval_every == 0  # a deterministic episode
         for k, v in r.items():
-            if k != "algorithm":
+            if k != "algorithm" and (evaluated or not k.startswith("eval_")):
                 assert np.isfinite(float(v)), (k, v)
-        assert r["nonfinite"] == "0"
+        assert r["nonfinite"] == "0" and (evaluated or r["eval_return"] == "nan")
     tot = jax.device_get(res.state.totals)
     # F = 100 on the global clock: a fit at every 100th step, switches or not
     steps = np.asarray(res.state.lib.slots.steps)          # [runs, K_max]
     f = cfg.schedule.f_values[0]
-    for r in range(2):
+    for r in range(len(RECALL_SEEDS)):
         fits = tot["fits"][r]
         assert int(res.state.lib.n_switches[r]) >= 2 and fits == cfg.total_steps // f
         events = jax.tree.map(lambda x: np.asarray(x)[r], res.state.events)
-        due, n = _reference_fits("global", events, cfg.total_steps, f, cfg.k_max)
-        warm = (due == 1) & (n >= cfg.schedule.learning_starts)  # new contexts wait again
+        ref = _reference_schedule(cfg, events, cfg.total_steps)
         per_fit = round(cfg.schedule.eta_values[0] * f)
-        assert tot["sac_updates"][r] == warm.sum() * per_fit < fits * per_fit
+        assert ref["fits"].sum() == fits
+        assert tot["sac_updates"][r] == ref["sac"].sum() < fits * per_fit  # new contexts wait again
         assert sum(int(x["n_fits"]) for x in rows if x["seed"] == str(r)) == fits
         assert steps[r].sum() <= cfg.total_steps
 
@@ -136,47 +163,105 @@ def test_learning_signal(tmp_path):
     assert last > first + 10, (first, last)
 
 
+# Detection on a hair trigger (h = 1, small gates) over contexts that alternate every episode:
+# many new contexts, refusals of a full library and recalls.
 SWITCHY = {"total_steps": 1000, "max_events": 1000, "schedule": {"f_values": [30]},
-           "cusum": {"h": 1.0, "delta": 0.5, "min_steps": 10, "disagreement_gate": 1e6, "density_floor": 0.0,
-                     "n_drop": 0, "k_max": 8}}
+           "cusum": {"h": 1.0, "delta": 3.0, "min_steps": 10, "disagreement_gate": 1e6, "density_floor": 0.0,
+                     "n_drop": 0, "k_max": 3}}
+ALTERNATING = [{"duration": EP, "target_velocity": 1.5 if i % 2 == 0 else 3.0,
+                "leg_factor": 1.0 if i % 2 == 0 else 0.0} for i in range(10)]
+# Two F and eta values, a new context's counter inside the first (F = 30 for its first 50 samples),
+# rollouts from counter 280 and a horizon ramp over counters 260-400 (tiny: H = 2).
+SCHEDULED = {"f_bounds": [300], "f_values": [30, 50], "eta_bounds": [300], "eta_values": [0.5, 0.2],
+             "new_context_steps": 250, "rollout_start": 280, "learning_starts": 20,
+             "horizon_ramp": [260, 400]}
 
 
-def _reference_fits(clock: str, events, total: int, f: int, k_max: int):
-    """Fits per step from the switch log, by the clock's rule, and the live context's samples at
-    each step (numpy, one run)."""
+def _reference_schedule(cfg, events, total: int) -> dict:
+    """Per step, from a run's switch log (numpy, one run): model fits, rollouts and their horizon,
+    SAC updates, and the live context's samples, as ScheduleConfig's rules put them."""
+    s, k_max, horizon = cfg.schedule, cfg.k_max, cfg.m2ac.horizon
     n = int(events.n)
-    moves = {int(s): int(z) for s, z, full in zip(events.step[:n], events.target[:n], events.full[:n])
-             if not full}
-    z, since, steps = 0, np.zeros(k_max, int), np.zeros(k_max, int)
-    fits, live_steps = np.zeros(total, int), np.zeros(total, int)
+    moves = {int(t): (int(z), bool(new)) for t, z, new, full in
+             zip(events.step[:n], events.target[:n], events.was_new[:n], events.full[:n]) if not full}
+    value = lambda bounds, values, c: values[sum(c >= b for b in bounds)]
+    a, b = s.horizon_ramp
+    ramp = lambda c: horizon if b == 0 else int(np.clip(np.floor(1 + (c - a) / max(b - a, 1) * (horizon - 1)), 1, horizon))
+    z, since, steps, start = 0, np.zeros(k_max, int), np.zeros(k_max, int), np.zeros(k_max, int)
+    out = {k: np.zeros(total, int) for k in ("fits", "rollouts", "horizon", "sac", "live_steps")}
     for t in range(total):  # a slot is fresh (0 samples) until first live: "stay" never recycles
-        z = moves.get(t, z)
+        recall = False
+        if t in moves:
+            z, new = moves[t]
+            start[z] = s.new_context_steps if new else start[z]
+            recall = not new
         since[z] += 1
         steps[z] += 1
-        live_steps[t] = steps[z]
-        if (t + 1) % f == 0 if clock == "global" else since[z] >= f:
-            fits[t], since[z] = 1, 0
-    return fits, live_steps
+        c, warm = start[z] + steps[z], steps[z] >= s.learning_starts
+        out["live_steps"][t] = steps[z]
+        f = value(s.f_bounds, s.f_values, c)
+        due = ((t + 1) % f == 0 if s.clock == "global" else since[z] >= f) or (recall and s.train_on_recall)
+        if due:
+            out["fits"][t], since[z] = 1, 0
+            if c >= s.rollout_start and warm:
+                out["rollouts"][t], out["horizon"][t] = 1, ramp(c)
+        period = s.sac_every if s.sac_every else f
+        sac_due = (t + 1) % s.sac_every == 0 if s.sac_every else due
+        if sac_due and warm:
+            out["sac"][t] = round(float(np.float32(value(s.eta_bounds, s.eta_values, c)) * np.float32(period)))
+    return out
 
 
-@pytest.mark.parametrize("clock", ["global", "context"])
-def test_training_periods_follow_the_clock_across_switches(clock, tmp_path):
-    """Under either clock the fits land where a numpy replay of the run's switch log puts them."""
-    cfg = make_config("game_mbcd", "tiny", {**SWITCHY, "schedule": {**SWITCHY["schedule"], "clock": clock}})
-    res = runner.run(cfg, schedules.builtin("abrupt_vel", 1000), [0], str(tmp_path), progress=False)
-    events = jax.tree.map(lambda x: np.asarray(x)[0], res.state.events)
-    assert int(res.state.lib.n_switches[0]) >= 3 and int(events.n) < cfg.max_events
-    fits = _reference_fits(clock, events, cfg.total_steps, 30, cfg.k_max)[0]
-    per_episode = [int(r["n_fits"]) for r in _rows(tmp_path / "episodes.csv")]
-    assert per_episode == list(fits.reshape(-1, EP).sum(1))
-    if clock == "global":
-        assert fits.sum() == cfg.total_steps // 30
+@pytest.mark.parametrize("algo,clock", [("game_mbcd", "global"), ("game_mbcd", "context"), ("mbcd", "global")])
+def test_training_periods_follow_the_schedule_across_switches(algo, clock, tmp_path):
+    """Under either clock the fits, rollouts (with their horizon) and SAC updates land where a
+    numpy replay of the run's switch log puts them: a new context continues the schedule from
+    new_context_steps (its first rollout as soon as it holds learning_starts samples), and mbcd
+    trains at once on a recall."""
+    scheduled = {k: v for k, v in SCHEDULED.items() if algo == "game_mbcd" or k != "new_context_steps"}
+    cfg = make_config(algo, "tiny", {**SWITCHY, "schedule": {**SWITCHY["schedule"], **scheduled, "clock": clock}})
+    assert (cfg.schedule.new_context_steps, cfg.schedule.train_on_recall) == ((250, False) if algo == "game_mbcd" else (0, True))
+    res = runner.run(cfg, schedules.from_contexts(ALTERNATING), [0, 1], str(tmp_path), progress=False)
+    rows = _rows(tmp_path / "episodes.csv")
+    per_ep = lambda x: list(x.reshape(-1, EP).sum(1))
+    early, recalls = [], []
+    for r in range(2):
+        events = jax.tree.map(lambda x: np.asarray(x)[r], res.state.events)
+        n = int(events.n)
+        assert n < cfg.max_events and int(events.was_new[:n].sum()) == cfg.k_max - 1
+        ref = _reference_schedule(cfg, events, cfg.total_steps)
+        mine = [x for x in rows if x["seed"] == str(r)]
+        assert [int(x["n_fits"]) for x in mine] == per_ep(ref["fits"])
+        assert [int(x["n_rollouts"]) for x in mine] == per_ep(ref["rollouts"])
+        assert [int(x["n_sac_updates"]) for x in mine] == per_ep(ref["sac"])
+        np.testing.assert_allclose([float(x["horizon"]) for x in mine],
+                                   [h / max(k, 1) for h, k in zip(per_ep(ref["horizon"]), per_ep(ref["rollouts"]))],
+                                   rtol=1e-6)
+        first_new = int(events.step[np.flatnonzero(events.was_new[:n])[0]])
+        early += [t for t in np.flatnonzero(ref["rollouts"]) if t >= first_new
+                  and ref["live_steps"][t] < cfg.schedule.rollout_start]
+        recalls += [int(t) for t, new, full in zip(events.step[:n], events.was_new[:n], events.full[:n])
+                    if not new and not full]
+        if algo == "mbcd":  # the recall rule moved fits: without it the replay disagrees
+            off = _reference_schedule(dataclasses.replace(cfg, schedule=dataclasses.replace(
+                cfg.schedule, train_on_recall=False)), events, cfg.total_steps)
+            assert per_ep(off["fits"]) != per_ep(ref["fits"])
+    assert recalls, "no recall happened"
+    if algo == "game_mbcd":  # the situation arose: a new context rolled out from its first samples
+        assert early
+    else:  # mbcd: a new context's fresh model waits for rollout_start samples; a recall fits at once
+        assert not early
 
 
 def test_schedule_value():
     b, v = jnp.array([250, 5000]), jnp.array([10, 100, 175])
     assert [int(schedule_value(b, v, n)) for n in (0, 249, 250, 4999, 5000, 10**6)] == [10, 10, 100, 100, 175, 175]
     assert int(schedule_value(jnp.zeros(0, jnp.int32), jnp.array([7]), 123)) == 7
+    # the thesis preset at 45K context samples: Appendix B's final F = 500 and eta = 2
+    s = make_config("game_mbcd").schedule
+    at = lambda bounds, values, n: float(schedule_value(jnp.asarray(bounds), jnp.asarray(values, jnp.float32), n))
+    assert (at(s.f_bounds, s.f_values, 45000), at(s.eta_bounds, s.eta_values, 45000)) == (500, 2)
+    assert (at(s.f_bounds, s.f_values, 30000), at(s.eta_bounds, s.eta_values, 30000)) == (250, 10)
 
 
 # mbcd as its public code trains SAC: eta updates every env step (sac_every = 1), here without

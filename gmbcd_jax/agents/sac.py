@@ -37,7 +37,7 @@ class SACConfig:
     gamma: float = 0.99
     tau: float = 0.005
     init_alpha: float = 1.0
-    alpha_loss: str = "alpha"
+    alpha_loss: str = "log_alpha"
     target_entropy: float | None = None  # None: -act_dim
     log_std_min: float = -20.0
     log_std_max: float = 2.0

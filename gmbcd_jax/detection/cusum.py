@@ -5,12 +5,14 @@ with Y = (s' - s, r), X = (s, a), each likelihood from the combined Gaussian (eq
 context's CUSUM ensemble. A switch fires when max_k W_k > h, to the argmax; then every W is reset.
 As in the public MBCD code, which h = 100 was tuned with, every likelihood is log(p + density_floor)
 and the combined variance has 1e-6 added; the gate is on the norm of the members' spread.
+Every likelihood goes through per-block `Evidence` (sums over the dynamics block s' - s and the
+reward), which is also what the detector benchmark records and replays (benchmarks/detector.py).
 
 Split between static and traced settings: `CusumConfig` (frozen, validated) holds everything;
-`CusumConfig.params()` turns it into `CusumParams`, whose numbers (h, delta, min_steps,
-disagreement_gate, density_floor, n_drop) are traced leaves, so sweeping them (or vmapping over
-them) reuses one compilation, while the two choices (new_mode, full_library) and the library
-shape (k_max, dataset_capacity) are static.
+`CusumConfig.params()` turns it into `CusumParams`, whose values (h, delta, gates, floor, n_drop,
+new_shift, calibration, new_cost, recall_cost, llr_clip) are traced leaves, so sweeping them (or vmapping over
+them) reuses one compilation, while new_mode, full_library, oracle and the library shape
+(k_max, dataset_capacity) are static.
 """
 from __future__ import annotations
 
@@ -20,27 +22,31 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from gmbcd_jax.models.ensemble import (EnsembleConfig, EnsembleState, combine, ensemble_apply,
-                                       gaussian_log_prob, model_targets)
-from gmbcd_jax.validation import check_choice, check_number
+from gmbcd_jax.models.ensemble import (LOG_2PI, VAR_EPS, EnsembleConfig, EnsembleState, combine,
+                                       ensemble_apply, model_targets)
+from gmbcd_jax.validation import ConfigError, check_choice, check_number
 
 NEW_MODES = ("std", "var")
 NEW_SHIFTS = ("joint", "per_block")
+CALIBRATIONS = ("off", "inflate", "full")
 FULL_LIBRARY_MODES = ("stay", "recycle_lru")
-VAR_EPS = 1e-6  # added to the combined variance (public code)
 
 
 @struct.dataclass
 class CusumParams:
-    """Detector settings as traced scalars (plus the two static choices)."""
+    """Detector settings as traced values (plus the static choices new_mode and full_library)."""
     h: jax.Array                  # switch threshold on max_k W_k
     delta: jax.Array              # shift of the "new" hypothesis
     min_steps: jax.Array          # W updates only once the live context has > min_steps samples
     disagreement_gate: jax.Array  # ... and while the live CUSUM ensemble's disagreement is below it
     density_floor: jax.Array      # every likelihood is log(p + density_floor); 0 = none
     n_drop: jax.Array             # transitions removed from the old context's dataset on a switch
+    per_block: jax.Array          # bool: new_shift == "per_block"
+    calibration: jax.Array        # int32: index of cusum.calibration in CALIBRATIONS
+    new_cost: jax.Array           # nats charged to the "new" hypothesis every step
+    recall_cost: jax.Array        # nats charged to every known hypothesis every step
+    llr_clip: jax.Array           # each step's log-ratio clipped to [-llr_clip, llr_clip]; 0 = none
     new_mode: str = struct.field(pytree_node=False, default="std")
-    new_shift: str = struct.field(pytree_node=False, default="per_block")
     full_library: str = struct.field(pytree_node=False, default="stay")
 
 
@@ -56,7 +62,19 @@ class CusumConfig:
       reward alone (1 of D = 18 outputs) only counts beyond about 7.4 predicted stds. "per_block":
       a uniform mixture of three hypotheses, the dynamics block s' - s shifted, the reward r
       shifted, or both, the unshifted outputs under the live model; a reward change then counts
-      beyond delta stds (issue 28: on the quick preset, a 1.5 -> 3.0 m/s jump is 5-10 stds).
+      beyond delta stds.
+    calibration: how each context's predicted variance is scaled by its CUSUM ensemble's holdout
+      calibration (EnsembleState.calibration, per output) before any likelihood: "off" (public
+      code), "inflate" (by the calibration where it is above 1: never sharpened) or "full".
+    new_cost: nats per step charged to the "new" hypothesis (CUSUM's reference value): "new" must
+      beat the live model by more than this on average, and a known context that explains the
+      data as well as "new" wins.
+    recall_cost: nats per step charged to every known context's hypothesis: a known context must
+      beat the live one by more than this on average. Contexts that differ in the reward only
+      share their dynamics, and there an older context's model (more data) beats a younger one's by
+      a few nats a step whichever context is live; the cost keeps that from switching.
+    llr_clip: each step's log-ratio of every hypothesis to the live model is clipped to
+      [-llr_clip, llr_clip] (0: none), so no fewer than h / llr_clip steps can cross h.
     disagreement_gate: W moves only while the L2 norm over output dims of the live CUSUM
       ensemble's member-mean standard deviations is below it (public code's max_std).
     density_floor: added to every likelihood before the log (public code: 1e-8), which bounds
@@ -64,17 +82,24 @@ class CusumConfig:
     full_library: what a "new" detection does when all k_max slots are taken: "stay" keeps the
       live context (W reset, counted in n_full_events); "recycle_lru" overwrites the least recently
       used non-live context with the new one (also counted in n_full_events).
+    oracle: switch at the scenario's true change points to the true context's slot (a new slot on
+      a first visit) instead of by CUSUM: perfect detection, for benchmarks and ablations.
     k_max, dataset_capacity: library shape (static), for library_init and slot_init.
     """
     h: float = 100.0
     delta: float = 2.0
     new_mode: str = "std"
     new_shift: str = "per_block"
+    calibration: str = "off"
+    new_cost: float = 0.0
+    recall_cost: float = 0.0
+    llr_clip: float = 0.0
     min_steps: int = 5000
     disagreement_gate: float = 0.5
     density_floor: float = 1e-8
     n_drop: int = 100
     full_library: str = "stay"
+    oracle: bool = False
     k_max: int = 8
     dataset_capacity: int = 100_000
 
@@ -83,11 +108,17 @@ class CusumConfig:
         check_number(f"{where}delta", self.delta, lo=0, lo_open=True)
         check_choice(f"{where}new_mode", self.new_mode, NEW_MODES)
         check_choice(f"{where}new_shift", self.new_shift, NEW_SHIFTS)
+        check_choice(f"{where}calibration", self.calibration, CALIBRATIONS)
+        check_number(f"{where}new_cost", self.new_cost, lo=0)
+        check_number(f"{where}recall_cost", self.recall_cost, lo=0)
+        check_number(f"{where}llr_clip", self.llr_clip, lo=0)
         check_number(f"{where}min_steps", self.min_steps, lo=0, integer=True)
         check_number(f"{where}disagreement_gate", self.disagreement_gate, lo=0, lo_open=True)
         check_number(f"{where}density_floor", self.density_floor, lo=0)
         check_number(f"{where}n_drop", self.n_drop, lo=0, integer=True)
         check_choice(f"{where}full_library", self.full_library, FULL_LIBRARY_MODES)
+        if not isinstance(self.oracle, bool):
+            raise ConfigError(f"{where}oracle", self.oracle, "must be true or false")
         check_number(f"{where}k_max", self.k_max, lo=2, integer=True)
         check_number(f"{where}dataset_capacity", self.dataset_capacity, lo=1, integer=True)
 
@@ -97,30 +128,69 @@ class CusumConfig:
                            disagreement_gate=jnp.float32(self.disagreement_gate),
                            density_floor=jnp.float32(self.density_floor),
                            n_drop=jnp.int32(self.n_drop),
-                           new_mode=self.new_mode, new_shift=self.new_shift,
-                           full_library=self.full_library)
+                           per_block=jnp.bool_(self.new_shift == "per_block"),
+                           calibration=jnp.int32(CALIBRATIONS.index(self.calibration)),
+                           new_cost=jnp.float32(self.new_cost),
+                           recall_cost=jnp.float32(self.recall_cost),
+                           llr_clip=jnp.float32(self.llr_clip),
+                           new_mode=self.new_mode, full_library=self.full_library)
 
 
-def new_hypothesis_log_prob(y, var, delta, new_mode: str) -> jax.Array:
-    """The "new" hypothesis (eqs. 16-17): log N(y; y + delta * scale, diag(var)), with scale = sqrt(var)
-    for new_mode "std", var for "var"; it depends on y only through its shape."""
-    scale = jnp.sqrt(var) if new_mode == "std" else var
-    return gaussian_log_prob(y, y + delta * scale, var)
+# ---- the evidence: per slot and output block (s' - s, r), each calibration -----------------------
+
+@struct.dataclass
+class Evidence:
+    """Per output block (last axis: dynamics s' - s, reward r) of one Gaussian at one transition."""
+    loglik: jax.Array  # log N(y; mu, var) summed over the block
+    logvar: jax.Array  # sum of log var over the block
+    var: jax.Array     # sum of var over the block
+    obs_dim: int = struct.field(pytree_node=False, default=17)  # outputs of the dynamics block
+
+    @property
+    def block_dims(self) -> jax.Array:
+        return jnp.array([self.obs_dim, 1.0])
 
 
-def shifted_blocks(new_shift: str, out_dim: int) -> jax.Array:
-    """[n, out_dim] bool: the outputs each "new" hypothesis shifts ("joint": all; "per_block": the
-    dynamics block s' - s, the reward r, or both)."""
-    reward, every = jnp.arange(out_dim) == out_dim - 1, jnp.ones(out_dim, bool)
-    return every[None] if new_shift == "joint" else jnp.stack([~reward, reward, every])
+def block_sums(x) -> jax.Array:
+    """[..., D] -> [..., 2]: sums over the dynamics block (the first D - 1) and the reward (last)."""
+    return jnp.stack([x[..., :-1].sum(-1), x[..., -1]], axis=-1)
 
 
-def new_log_likelihood(live, new, new_shift: str) -> jax.Array:
-    """Unfloored log p_new from per-output log densities [..., D] under the live model and under the
-    shifted Gaussian: the uniform mixture over the hypotheses of shifted_blocks."""
-    blocks = shifted_blocks(new_shift, live.shape[-1])
+def evidence(y, mu, var) -> Evidence:
+    """The block sums of log N(y; mu, var), log var and var (per output dims on the last axis)."""
+    return Evidence(loglik=block_sums(-0.5 * ((y - mu) ** 2 / var + jnp.log(var) + LOG_2PI)),
+                    logvar=block_sums(jnp.log(var)), var=block_sums(var), obs_dim=y.shape[-1] - 1)
+
+
+def calibrated_var(var, calibration, mode) -> jax.Array:
+    """var scaled by the holdout calibration under CALIBRATIONS[mode] (traced index)."""
+    scale = jnp.where(mode == 1, jnp.maximum(calibration, 1.0), calibration)
+    return var * jnp.where(mode == 0, 1.0, scale)
+
+
+def context_gaussians(ens_cfg: EnsembleConfig, cusum_models: EnsembleState, obs, act, reward, next_obs):
+    """Y = (s' - s, r) and every library slot's combined Gaussian at X = (s, a) (variance + VAR_EPS,
+    uncalibrated): (y [D], mu [K_max, D], var [K_max, D], disagreement [K_max])."""
+    y = model_targets(obs, reward, next_obs)
+    mean, var = jax.vmap(lambda m: ensemble_apply(ens_cfg, m, obs, act))(cusum_models)  # [K, N, d]
+    mu, v = jax.vmap(combine)(mean, var)
+    return y, mu, v + VAR_EPS, jax.vmap(ensemble_disagreement)(mean)
+
+
+def new_hypothesis_blocks(ev: Evidence, delta, new_mode: str) -> jax.Array:
+    """The "new" hypothesis (eqs. 16-17) per block: log N(y; y + delta * scale, diag(var)) with
+    scale = sqrt(var) ("std") or var ("var"); it depends on y only through the block's shape."""
+    shift2 = delta ** 2 * (ev.block_dims if new_mode == "std" else ev.var)  # sum of (shift / std)^2
+    return -0.5 * (shift2 + ev.logvar + ev.block_dims * LOG_2PI)
+
+
+def new_log_likelihood(live, new, per_block) -> jax.Array:
+    """Unfloored log p_new from per-block log densities [..., 2] under the live model and under the
+    shifted Gaussian: "per_block" (traced bool) the uniform mixture of the dynamics block shifted,
+    the reward shifted, or both (the unshifted block under the live model); else both shifted."""
+    blocks = jnp.array([[True, False], [False, True], [True, True]])
     lp = jnp.where(blocks, new[..., None, :], live[..., None, :]).sum(-1)
-    return jax.nn.logsumexp(lp, axis=-1) - jnp.log(blocks.shape[0])
+    return jnp.where(per_block, jax.nn.logsumexp(lp, axis=-1) - jnp.log(3.0), lp[..., 2])
 
 
 def floored(log_p, density_floor) -> jax.Array:
@@ -133,21 +203,13 @@ def ensemble_disagreement(member_means) -> jax.Array:
     return jnp.linalg.norm(jnp.std(member_means, axis=0), axis=-1)
 
 
-def output_log_probs(ens_cfg: EnsembleConfig, cusum_models: EnsembleState, obs, act, reward, next_obs,
-                     z, params: CusumParams):
-    """Unfloored log densities of Y given X per output dimension of Y = (s' - s, r).
-
-    cusum_models has a leading K_max axis. Returns (known [K_max, ..., D], new [..., D],
-    disagreement): each slot's combined Gaussian, the "new" hypothesis built from live slot z, and
-    the live ensemble's disagreement at X.
-    """
-    y = model_targets(obs, reward, next_obs)
-    mean, var = jax.vmap(lambda m: ensemble_apply(ens_cfg, m, obs, act))(cusum_models)  # [K, N, ..., d]
-    mu, v = jax.vmap(combine)(mean, var)                                                # [K, ..., d]
-    v = v + VAR_EPS
-    known = gaussian_log_prob(y[..., None], mu[..., None], v[..., None])
-    new = new_hypothesis_log_prob(y[..., None], v[z][..., None], params.delta, params.new_mode)
-    return known, new, ensemble_disagreement(mean[z])
+def hypothesis_log_likelihoods(ev: Evidence, z, params: CusumParams):
+    """(loglik_known [K_max], loglik_new), floored, from every slot's evidence [K_max, 2] and the
+    live slot z, which the "new" hypothesis shifts."""
+    live = jax.tree.map(lambda x: x[z], ev)
+    new = new_log_likelihood(live.loglik, new_hypothesis_blocks(live, params.delta, params.new_mode),
+                             params.per_block)
+    return floored(ev.loglik.sum(-1), params.density_floor), floored(new, params.density_floor)
 
 
 def context_log_likelihoods(ens_cfg: EnsembleConfig, cusum_models: EnsembleState, obs, act, reward,
@@ -155,22 +217,30 @@ def context_log_likelihoods(ens_cfg: EnsembleConfig, cusum_models: EnsembleState
     """Log-likelihoods of Y given X under every library slot's CUSUM ensemble.
 
     cusum_models has a leading K_max axis. Returns (loglik_known [K_max], loglik_new, disagreement):
-    the combined-Gaussian log-likelihood per slot, the "new" hypothesis built from live slot z (both
-    floored), and the live ensemble's disagreement at X.
+    the combined-Gaussian log-likelihood per slot (variance calibrated per params.calibration),
+    the "new" hypothesis built from live slot z (both floored), and the live ensemble's
+    disagreement at X.
     """
-    known, new, disagreement = output_log_probs(ens_cfg, cusum_models, obs, act, reward, next_obs, z, params)
-    return (floored(known.sum(-1), params.density_floor),
-            floored(new_log_likelihood(known[z], new, params.new_shift), params.density_floor), disagreement)
+    y, mu, var, disagreement = context_gaussians(ens_cfg, cusum_models, obs, act, reward, next_obs)
+    var = calibrated_var(var, cusum_models.calibration, params.calibration)
+    known, new = hypothesis_log_likelihoods(evidence(y, mu, var), z, params)
+    return known, new, disagreement[z]
 
 
-def cusum_statistics(W, loglik_known, loglik_new, active, z, gate_open) -> jax.Array:
+def cusum_statistics(W, loglik_known, loglik_new, active, z, gate_open,
+                     params: CusumParams) -> jax.Array:
     """One step of eq. 15 on W [K_max + 1] (last = "new"); unchanged while the gate is closed.
 
+    The "new" hypothesis pays params.new_cost and every known one params.recall_cost; every ratio
+    is then clipped to [-llr_clip, llr_clip] (0: none).
     Inactive slots and the live slot z stay at 0. Non-finite ratios count as no evidence (NaN) or as
     the largest finite float (+-inf).
     """
     k_max = active.shape[-1]
     ratio = jnp.nan_to_num(jnp.append(loglik_known, loglik_new) - loglik_known[z], nan=0.0)
+    ratio = ratio - jnp.where(jnp.arange(k_max + 1) == k_max, params.new_cost, params.recall_cost)
+    clip = params.llr_clip
+    ratio = jnp.where(clip > 0, jnp.clip(ratio, -clip, clip), ratio)
     counts = jnp.append(active, True) & (jnp.arange(k_max + 1) != z)
     updated = jnp.where(counts, jnp.maximum(0.0, W + ratio), 0.0)
     return jnp.where(gate_open, updated, W)
@@ -185,4 +255,5 @@ def cusum_decide(W, z, h):
 
 def cusum_update(W, loglik_known, loglik_new, active, z, gate_open, params: CusumParams):
     """Eqs. 15 and 18 for one transition: (W, switch, target); target == K_max means a new context."""
-    return cusum_decide(cusum_statistics(W, loglik_known, loglik_new, active, z, gate_open), z, params.h)
+    W = cusum_statistics(W, loglik_known, loglik_new, active, z, gate_open, params)
+    return cusum_decide(W, z, params.h)

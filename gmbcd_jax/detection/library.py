@@ -27,6 +27,7 @@ class ContextSlot:
     data: RingBuffer              # D_z
     steps: jax.Array              # real samples collected in this context
     since_train: jax.Array        # real samples since the context's last model training
+    schedule_start: jax.Array     # the context's schedule counter at its start (counter = this + steps)
 
 
 @struct.dataclass
@@ -65,7 +66,7 @@ def slot_init(rollout_model: EnsembleState, cusum_model: EnsembleState, agent: A
     """A context with an empty dataset of the given capacity."""
     return ContextSlot(rollout_model=rollout_model, cusum_model=cusum_model, agent=agent,
                        data=buffer_init(capacity, obs_dim, act_dim), steps=jnp.int32(0),
-                       since_train=jnp.int32(0))
+                       since_train=jnp.int32(0), schedule_start=jnp.int32(0))
 
 
 def library_init(slot0: ContextSlot, k_max: int) -> Library:
@@ -107,13 +108,14 @@ def record_transition(lib: Library, item: Transition) -> Library:
 
 
 def switch_context(lib: Library, target, fresh_cusum_model: EnsembleState, t,
-                   params: CusumParams) -> Library:
+                   params: CusumParams, schedule_start=0) -> Library:
     """Makes `target` live (K_max = a new context); target == z changes nothing.
 
     Any switch drops the last n_drop transitions of the old context's dataset and resets W.
     A new context takes the next free slot (or, full with "recycle_lru", the least recently used
     non-live one) with copies of the live rollout model and agent, the given fresh CUSUM model, an
-    empty dataset and zero counters; a known context becomes live unchanged. A "new" target with a
+    empty dataset, zero sample counters and its schedule counter at `schedule_start`; a known
+    context becomes live unchanged. A "new" target with a
     full library and "stay" keeps z and the datasets, resets W and counts a full event.
     """
     k_max = lib.k_max
@@ -145,7 +147,8 @@ def switch_context(lib: Library, target, fresh_cusum_model: EnsembleState, t,
         rollout_model=jax.tree.map(lambda xs: put(xs, xs[old]), s.rollout_model),
         cusum_model=jax.tree.map(put, s.cusum_model, fresh_cusum_model),
         agent=jax.tree.map(lambda xs: put(xs, xs[old]), s.agent),
-        data=data, steps=put(s.steps, 0), since_train=put(s.since_train, 0))
+        data=data, steps=put(s.steps, 0), since_train=put(s.since_train, 0),
+        schedule_start=put(s.schedule_start, jnp.asarray(schedule_start, jnp.int32)))
 
     t = jnp.asarray(t, jnp.int32)
     last_used = lib.last_used.at[jnp.where(do, old, k_max)].set(t, mode="drop")
@@ -159,22 +162,43 @@ def switch_context(lib: Library, target, fresh_cusum_model: EnsembleState, t,
 
 
 def detect_step(ens_cfg: EnsembleConfig, lib: Library, transition: Transition,
-                fresh_cusum_model: EnsembleState, t,
-                params: CusumParams) -> tuple[Library, DetectionEvent]:
+                fresh_cusum_model: EnsembleState, t, params: CusumParams,
+                schedule_start=0) -> tuple[Library, DetectionEvent]:
     """CUSUM for one real transition: likelihoods, gates, W update, maybe a switch (Algorithm 1).
 
     fresh_cusum_model becomes the CUSUM ensemble of a context created by this step (e.g. a spare
-    ensemble_init the caller re-draws after event.was_new). The transition itself is not recorded:
+    ensemble_init the caller re-draws after event.was_new), schedule_start its schedule counter's
+    start (switch_context). The transition itself is not recorded:
     call record_transition after this, so that it lands in the context now live.
     """
     tr, z = transition, lib.z
     loglik_known, loglik_new, disagreement = context_log_likelihoods(
         ens_cfg, lib.slots.cusum_model, tr.obs, tr.action, tr.reward, tr.next_obs, z, params)
     gate_open = (lib.slots.steps[z] > params.min_steps) & (disagreement < params.disagreement_gate)
-    W = cusum_statistics(lib.W, loglik_known, loglik_new, lib.active, z, gate_open)
+    W = cusum_statistics(lib.W, loglik_known, loglik_new, lib.active, z, gate_open, params)
     W_reset, detected, target = cusum_decide(W, z, params.h)
-    new = switch_context(lib.replace(W=W_reset), target, fresh_cusum_model, t, params)
+    new = switch_context(lib.replace(W=W_reset), target, fresh_cusum_model, t, params, schedule_start)
     return new, DetectionEvent(detected=detected, switched=new.n_switches > lib.n_switches,
                                target=target, was_new=new.n_new > lib.n_new,
                                full=new.n_full_events > lib.n_full_events, max_W=jnp.max(W),
                                gate_open=gate_open, disagreement=disagreement)
+
+
+def oracle_switch(lib: Library, slot_truth: jax.Array, truth, fresh_cusum_model: EnsembleState, t,
+                  params: CusumParams, schedule_start=0) -> tuple[Library, DetectionEvent, jax.Array]:
+    """Perfect detection (cusum.oracle): on a change of the true context id `truth`, switch to the
+    slot that holds it, or to a new slot on its first visit (switch_context's rules, a full
+    library included, with n_drop 0: every transition recorded belongs to the context it went
+    to). slot_truth [K_max] is each slot's true id (-1: none); returns it updated."""
+    k_max, z = lib.k_max, lib.z
+    known = (slot_truth == truth) & lib.active
+    target = jnp.where(slot_truth[z] == truth, z, jnp.where(known.any(), jnp.argmax(known), k_max))
+    new = switch_context(lib.replace(W=jnp.zeros_like(lib.W)), target, fresh_cusum_model, t,
+                         params.replace(n_drop=jnp.zeros_like(params.n_drop)), schedule_start)
+    was_new = new.n_new > lib.n_new
+    slot_truth = slot_truth.at[jnp.where(was_new, new.z, k_max)].set(truth, mode="drop")
+    zero = jnp.float32(0.0)
+    return new, DetectionEvent(detected=target != z, switched=new.n_switches > lib.n_switches,
+                               target=target.astype(jnp.int32), was_new=was_new,
+                               full=new.n_full_events > lib.n_full_events, max_W=zero,
+                               gate_open=jnp.bool_(False), disagreement=zero), slot_truth

@@ -38,8 +38,9 @@ SOLVER_LOOPS = ("mjx", "scan", "unrolled")
 # "mujoco_c" (MuJoCo's C engine on the host CPU through a callback, the same model and solver
 # settings in float64; one device-host round trip per env step).
 PHYSICS = ("mjx", "mujoco_c")
-# Which action the control cost charges: the policy's ("action", the thesis text) or the one the
-# actuators receive after the leg fault's scaling ("applied", the public code).
+# Which action the control cost charges: the one the actuators receive after the leg fault's
+# scaling ("applied": the public code; the thesis's "energy consumed to activate the actuators")
+# or the policy's ("action").
 CTRL_COST_ON = ("action", "applied")
 
 
@@ -50,7 +51,7 @@ class EnvConfig:
     leg_actuators: Sequence[int] = (1, 2)
     episode_length: int = 1000
     ctrl_cost: float = 0.1
-    ctrl_cost_on: str = "action"
+    ctrl_cost_on: str = "applied"
     solver_iterations: int = 4
     ls_iterations: int = 4
     solver_loops: str = "mjx"

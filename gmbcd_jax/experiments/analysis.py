@@ -23,6 +23,7 @@ N_POST = 10          # episodes after a change searched for the minimum
 N_FINAL = 5          # last episodes that give the final return
 RECOVER_SHARE = 0.9  # share of the drop to win back
 WINDOW_EPISODES = 5  # default attribution window of a switch to a change, in episodes
+AFTER_DETECTION = 5000  # steps after a change's detecting switch whose SAC updates and rollouts are counted
 FIG_SIZE = (10, 7)   # inches; at DPI this is 1000 x 700 px
 DPI = 100
 # Algorithms without the CUSUM detector (config.UNUSED_SECTIONS lists "cusum" for them); not
@@ -51,6 +52,10 @@ DEFINITIONS = {
                       "pre - {lost:g} * drop (90% of the drop won back; with drop <= 0 the episode "
                       "of the minimum itself); 'not recovered' if none.",
     "final return": "mean return of the last {n_final} episodes.",
+    "evaluation": "a deterministic episode (tanh of the policy mean) of the live policy in the true "
+                  "context of the run's step, from a reset shared by every run and algorithm, "
+                  "every eval_every episodes; 'before' a change: the last one at or before it; "
+                  "'final': the run's last one; velocity: its mean x-velocity (m/s).",
     "auc": "area under the return-versus-episode curve: the sum of all episodic returns "
            "(= mean episodic return x number of episodes).",
     "switch": "an events.csv row whose target differs from its source (full-library refusals "
@@ -66,6 +71,9 @@ DEFINITIONS = {
                     "a drift interval it is a drift switch; any other switch (before the first "
                     "change, or later than the window outside drifts) "
                     "is a false alarm.",
+    "learning after detection": "SAC updates and rollout calls of the episodes ending in the "
+                                "{after} steps after a change's detecting switch (episode "
+                                "granularity); not detected: none counted.",
     "contexts created": "the run's largest n_contexts, against the number of distinct "
                         "stationary true contexts (recurring ones counted once).",
     "loglik slope": "per seed, the least-squares slope of the members' mean log-likelihood against "
@@ -211,14 +219,24 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
     per_change = [drop_and_recovery(t_end, ret, c["step"], c["post_end"], k, n_post) for c in changes]
     detections = [detection_delay(ev_step, ev_target, is_switch, c["step"], c["post_end"]) for c in changes]
     kinds = classify_switches(ev_step, changes, contexts, window, [d[1] for d in detections])[is_switch]
+    ev_ok = np.isfinite(ep["eval_return"].to_numpy(np.float64)) if "eval_return" in ep.columns else np.zeros(len(ep), bool)
+    ev_t, ev_ret = t_end[ev_ok], ep["eval_return"].to_numpy(np.float64)[ev_ok] if ev_ok.any() else np.zeros(0)
+    ev_vel = ep["eval_velocity"].to_numpy(np.float64)[ev_ok] if ev_ok.any() else np.zeros(0)
+    before = lambda x, step: float(x[ev_t <= step][-1]) if np.any(ev_t <= step) else math.nan
     out = {
         "mean_return_per_context": mean_return_per_context(t_end, ret, contexts).tolist(),
+        "eval_before_change": [before(ev_ret, c["step"]) for c in changes],
+        "eval_velocity_before_change": [before(ev_vel, c["step"]) for c in changes],
+        "eval_final": float(ev_ret[-1]) if ev_ret.size else math.nan,
+        "eval_velocity_final": float(ev_vel[-1]) if ev_vel.size else math.nan,
         "pre_change_level": [p[0] for p in per_change],
         "drop": [p[1] for p in per_change],
         "recovery_steps": [p[2] for p in per_change],
         "final_return": float(ret[-N_FINAL:].mean()),
         "auc": float(ret.sum()),
         "detection_delay": [d[0] for d in detections],
+        "sac_updates_after_detection": [_work_after(ep, t_end, ev_step, d[1], "n_sac_updates") for d in detections],
+        "rollouts_after_detection": [_work_after(ep, t_end, ev_step, d[1], "n_rollouts") for d in detections],
         "new_at_detection": [float(was_new[d[1]]) if d[1] >= 0 else math.nan for d in detections],
         "n_switches": int(is_switch.sum()),
         "false_alarms": int(np.sum(kinds == "false_alarm")),
@@ -229,6 +247,15 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
     if "nonfinite" in ep.columns:
         out["nonfinite_episodes"] = int(np.sum(ep["nonfinite"].to_numpy() > 0))
     return out
+
+
+def _work_after(ep: pd.DataFrame, t_end: np.ndarray, ev_step: np.ndarray, event: int, column: str) -> float:
+    """The column's sum over the episodes ending in the AFTER_DETECTION steps after event (NaN:
+    no event, or no such column)."""
+    if event < 0 or column not in ep.columns:
+        return math.nan
+    at = ev_step[event]
+    return float(ep[column].to_numpy(np.float64)[(t_end > at) & (t_end <= at + AFTER_DETECTION)].sum())
 
 
 def loglik_slope(loglik: pd.DataFrame) -> float:
@@ -294,7 +321,8 @@ def summary_from(res: Results, k: int = K_PRE, n_post: int = N_POST, window: int
             agg[key] = [stat(vals) for vals in zip(*column)] if isinstance(first, list) else stat(column)
         per_alg[alg] = agg
         per_seed[alg] = {str(s): runs[s] for s in seeds}
-    rules = {name: text.format(k=k, n_post=n_post, lost=1 - RECOVER_SHARE, n_final=N_FINAL, window=window)
+    rules = {name: text.format(k=k, n_post=n_post, lost=1 - RECOVER_SHARE, n_final=N_FINAL, window=window,
+                               after=AFTER_DETECTION)
              for name, text in DEFINITIONS.items()}
     return _finite_or_none({
         "name": exp.get("name"), "preset": exp.get("preset"), "steps": exp.get("steps"),
@@ -358,14 +386,24 @@ def markdown(summary: Mapping[str, Any]) -> str:
                    lambda s, j: [format_stat(s["pre_change_level"][j], s["n_seeds"]),
                                  format_stat(s["drop"][j], s["n_seeds"]),
                                  format_stat(s["recovery_steps"][j], s["n_seeds"], 0, "not recovered")])
-    per_alg("Final return and area under the return curve", ["final return", "auc (sum of returns)"],
-            lambda s: [format_stat(s["final_return"], s["n_seeds"]), format_stat(s["auc"], s["n_seeds"])])
+    per_alg("Final return and area under the return curve",
+            ["final return", "auc (sum of returns)", "final evaluation", "its velocity"],
+            lambda s: [format_stat(s["final_return"], s["n_seeds"]), format_stat(s["auc"], s["n_seeds"]),
+                       format_stat(s["eval_final"], s["n_seeds"]),
+                       format_stat(s["eval_velocity_final"], s["n_seeds"], 2)])
+    if chg:
+        per_change("Evaluation before each change", ["return", "velocity"],
+                   lambda s, j: [format_stat(s["eval_before_change"][j], s["n_seeds"]),
+                                 format_stat(s["eval_velocity_before_change"][j], s["n_seeds"], 2)])
     na = "n/a (no detector)"
     if chg:
-        per_change("Detection delay at each change", ["delay (steps)", "new at detection"],
+        per_change("Detection delay at each change", ["delay (steps)", "new at detection",
+                                                      f"SAC updates, rollouts in {AFTER_DETECTION} steps after"],
                    lambda s, j: [format_stat(s["detection_delay"][j], s["n_seeds"], 0, "not detected"),
-                                 format_stat(s["new_at_detection"][j], s["n_seeds"], 2)]
-                   if s["has_detector"] else [na, na])
+                                 format_stat(s["new_at_detection"][j], s["n_seeds"], 2),
+                                 format_stat(s["sac_updates_after_detection"][j], s["n_seeds"], 0) + ", "
+                                 + format_stat(s["rollouts_after_detection"][j], s["n_seeds"], 0)]
+                   if s["has_detector"] else [na, na, na])
     per_alg("Detection: false alarms and contexts created",
             ["false alarms", "drift switches", "full refusals", "contexts created / true distinct"],
             lambda s: ([format_stat(s[key], s["n_seeds"])

@@ -16,6 +16,7 @@ from flax import struct
 from gmbcd_jax.validation import ConfigError, check_number
 
 LOG_2PI = jnp.log(2.0 * jnp.pi)
+VAR_EPS = 1e-6  # added to the combined variance where a likelihood is taken (public code)
 PUBLIC_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)  # per Dense layer, public code (MBPO)
 
 
@@ -93,6 +94,8 @@ class EnsembleState:
     params: dict          # member parameters, leading axis N
     normalizer: Normalizer
     holdout_mse: jax.Array  # [N] each member's holdout MSE at its last fit (0 before any)
+    calibration: jax.Array  # [out_dim] holdout mean of (y - mu)^2 / (var + VAR_EPS) per output under
+                            # the combined Gaussian at the last fit (1 before any)
 
 
 def _net(cfg: EnsembleConfig) -> GaussianMLP:
@@ -104,7 +107,7 @@ def ensemble_init(key: jax.Array, cfg: EnsembleConfig) -> EnsembleState:
     params = jax.vmap(lambda k: _net(cfg).init(k, jnp.zeros((1, cfg.in_dim))))(keys)
     return EnsembleState(params=params,
                          normalizer=Normalizer(jnp.zeros(cfg.in_dim), jnp.ones(cfg.in_dim)),
-                         holdout_mse=jnp.zeros(cfg.n_members))
+                         holdout_mse=jnp.zeros(cfg.n_members), calibration=jnp.ones(cfg.out_dim))
 
 
 def fit_normalizer(x: jax.Array, mask: jax.Array) -> Normalizer:

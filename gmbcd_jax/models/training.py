@@ -7,7 +7,8 @@ the mean) by more than `min_improvement` (relative) for `patience` epochs, or at
 As in MBPO a member's reference score moves only on such an improvement, so slow steady progress
 still adds up; improvements are relative to |reference| (NLL can be negative). Each member
 returns its parameters of least holdout score over all epochs, the warm start included, and the
-returned state carries their holdout MSE (for elites).
+returned state carries their holdout MSE (for elites) and the combined Gaussian's calibration on
+the holdout (per output, the mean squared standardised residual: 1 when its variance is right).
 An epoch visits every training row, or, past `max_epoch_rows` of them, that many uniform draws:
 bounded work per fit as D grows (the quick preset's all-data CUSUM fit; the thesis preset visits
 every row).
@@ -40,8 +41,8 @@ import optax
 from flax import struct
 
 from gmbcd_jax.buffers import RingBuffer, Transition, recent_indices
-from gmbcd_jax.models.ensemble import (EnsembleConfig, EnsembleState, fit_normalizer,
-                                       gaussian_nll, member_apply, member_apply_each,
+from gmbcd_jax.models.ensemble import (VAR_EPS, EnsembleConfig, EnsembleState, combine,
+                                       fit_normalizer, gaussian_nll, member_apply, member_apply_each,
                                        model_inputs, model_targets, squared_error)
 from gmbcd_jax.validation import ConfigError, check_choice, check_number
 
@@ -62,7 +63,7 @@ class FitConfig:
     logvar_penalty: float = 0.01  # weight of sum(max_logvar) - sum(min_logvar)
     scan_batches: int = 16        # minibatches per static inner scan; 0 = a whole epoch
     max_epoch_rows: int = 0       # training rows an epoch visits (uniform draws past it); 0 = all
-    stop_metric: str = "nll"      # holdout score for stopping and the best parameters: STOP_METRICS
+    stop_metric: str = "mse"      # holdout score for stopping and the best parameters: STOP_METRICS
 
     def validate(self, where: str = "fit.") -> None:
         check_number(f"{where}lr", self.lr, lo=0, lo_open=True)
@@ -191,12 +192,19 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
         x_hold, y_hold = x[hold_pos], y[hold_pos]
         hold_w = jnp.arange(hold_cap) < n_hold
 
+        per_row = lambda e: jnp.where(hold_w, e, 0.0).sum(-1) / jnp.maximum(n_hold, 1)
+
         def holdout(params):
             """{"nll", "mse"}: [N] holdout NLL and MSE of each member."""
             mean, logvar = member_apply(ens_cfg, params, normalizer, x_hold)
-            per_row = lambda e: jnp.where(hold_w, e, 0.0).sum(-1) / jnp.maximum(n_hold, 1)
             return {"nll": per_row(gaussian_nll(mean, logvar, y_hold)),
                     "mse": per_row(squared_error(mean, y_hold))}
+
+        def calibration(params):
+            """[out_dim] holdout mean of the squared standardised residual of the combined Gaussian."""
+            mean, logvar = member_apply(ens_cfg, params, normalizer, x_hold)
+            mu, var = combine(mean, jnp.exp(logvar))
+            return per_row(((y_hold - mu) ** 2 / (var + VAR_EPS)).T)
 
         train_pos = order[jnp.minimum(n_hold + jnp.arange(train_cap), rows - 1)]
         if fit_cfg.bootstrap:
@@ -273,7 +281,8 @@ def make_fit(ens_cfg: EnsembleConfig, fit_cfg: FitConfig) -> Callable:
                     train=jnp.full(n_mem, jnp.nan))
         out = jax.lax.while_loop(running, epoch, init)
         best = out["best"]
-        trained = EnsembleState(params=out["best_params"], normalizer=normalizer, holdout_mse=best["mse"])
+        trained = EnsembleState(params=out["best_params"], normalizer=normalizer, holdout_mse=best["mse"],
+                                calibration=calibration(out["best_params"]))
         info = FitInfo(epochs=out["epoch"], holdout_nll=best["nll"], holdout_mse=best["mse"],
                        history=out["history"], train_nll=out["train"], n_train=n_train,
                        n_holdout=n_hold, holdout=is_hold)

@@ -12,7 +12,7 @@ import dataclasses
 import json
 import os
 import time
-from typing import Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -23,12 +23,13 @@ from tqdm import tqdm
 from gmbcd_jax.config import Config, to_dict
 from gmbcd_jax.envs.schedules import Scenario, stack
 from gmbcd_jax.trainer.checkpoint import Checkpointer
-from gmbcd_jax.trainer.train import FAULT_BITS, EpisodeMetrics, RunState, make_train, vmap_runs
+from gmbcd_jax.trainer.train import (FAULT_BITS, EpisodeMetrics, RunState, TrainParams, make_train,
+                                     vmap_runs)
 from gmbcd_jax.validation import ConfigError, check_same_run
 
 BATCH_AXIS = "runs"
 EPISODE_COLUMNS = [f.name for f in dataclasses.fields(EpisodeMetrics)
-                   if f.name not in ("episode", "t_end", "z_blocks", "truth_blocks")]
+                   if f.name not in ("episode", "t_end", "z_blocks", "truth_blocks", "trace")]
 CSV_NAMES = {"ret": "return"}  # EpisodeMetrics field -> episodes.csv column
 EVENT_COLUMNS = ["algorithm", "seed", "step", "source", "target", "was_new", "full"]
 
@@ -130,10 +131,14 @@ def _jitted(cfg: Config, what, build, **jit_kwargs):
 
 def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[int], out_dir: str, *,
         resume: bool = False, progress: bool = True, devices=None, label: str | None = None,
-        max_chunks: int | None = None, run_dirs: Sequence[str] | None = None) -> RunResult:
+        max_chunks: int | None = None, run_dirs: Sequence[str] | None = None,
+        tune: Callable[[TrainParams], TrainParams] | None = None) -> RunResult:
     """Trains every seed for cfg.total_steps, writing metrics and checkpoints under out_dir.
 
     run_dirs: where each run's metrics go (default out_dir for all; a batch of several studies).
+    tune: maps the batch's traced parameters (leading axis: runs) to the ones to train with, e.g.
+    per-run CUSUM thresholds in one compilation; config.json records cfg only, so a resume must pass
+    the same tune.
     max_chunks stops after that many chunks (for tests and time-boxed sessions; resume continues).
     resume continues from the newest usable checkpoint, with the config saved in out_dir only.
     """
@@ -145,6 +150,8 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
         check_same_run(saved, to_dict(cfg))
     label = label or cfg.algorithm
     batch = BatchRun(cfg, scenarios, seeds, devices)
+    if tune is not None:
+        batch.params = batch.place(tune(batch.params))
     state = batch.init()
     ckpt = Checkpointer(os.path.join(out_dir, "checkpoints"))
     start, resumed_from = 0, None
@@ -162,7 +169,7 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
     total, ep_len, n_runs = cfg.n_episodes, cfg.episode_length, len(batch.seeds)
     bar = tqdm(total=cfg.total_steps, initial=start * ep_len, unit="step", disable=not progress,
                desc=f"{label} x{n_runs}", dynamic_ncols=True)
-    episode, chunks = start, 0
+    episode, chunks, full_warned = start, 0, set()
     timing = TimingLog(os.path.join(out_dir, "timing.csv"), n_runs, ep_len, fresh=start == 0)
     try:
         while episode < total and (max_chunks is None or chunks < max_chunks):
@@ -173,6 +180,7 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
             elapsed = time.perf_counter() - t0
             writer.append(metrics, state)  # padded runs are past len(seeds) and not written
             _raise_on_fault(metrics, batch.seeds, ep_len, label, ckpt)
+            full_warned = _warn_full_library(state, batch.seeds, cfg, label, full_warned)
             episode += n
             chunks += 1
             ckpt.save(episode, state)
@@ -183,6 +191,22 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
         bar.close()
         ckpt.close()
     return RunResult(state=state, out_dir=out_dir, episodes_done=episode, resumed_from=resumed_from)
+
+
+def _warn_full_library(state: RunState, seeds, cfg, label: str, warned: set) -> set:
+    """Says once per seed when its context library first refused a new context (the run goes on
+    in the live context; summary.md counts every refusal)."""
+    full = np.asarray(state.lib.n_full_events)[:len(seeds)]
+    for r in np.flatnonzero(full > 0):
+        if seeds[r] not in warned:
+            ev = jax.device_get(jax.tree.map(lambda x: x[r], state.events))
+            at = [int(s) for s, f in zip(ev.step[:min(int(ev.n), cfg.max_events)], ev.full) if f]
+            print(f"[gmbcd_jax] warning: {label} seed {seeds[r]}: the context library is full "
+                  f"(cusum.k_max = {cfg.cusum.k_max}); a new context detected at step "
+                  f"{at[0] if at else '?'} was refused and the live one kept (cusum.full_library = "
+                  f"{cfg.cusum.full_library!r}; 'recycle_lru' reuses the least recently used slot)")
+            warned = warned | {seeds[r]}
+    return warned
 
 
 def _raise_on_fault(m: EpisodeMetrics, seeds, ep_len: int, label: str, ckpt: Checkpointer) -> None:

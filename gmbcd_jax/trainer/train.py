@@ -5,7 +5,8 @@
 running. Every real step: act with the live context's policy, step the MJX env, update CUSUM
 (maybe switching context) and append the transition to D_z. Every F steps (`schedule.clock`:
 t mod F = 0, or F samples of the live context since its last training; F by the live context's
-own step counter): the model player's best response, M2AC rollouts into D_sim, and eta * F SAC steps.
+schedule counter, which a new context starts at `schedule.new_context_steps`): the model player's
+best response, M2AC rollouts into D_sim, and eta * F SAC steps.
 
 Batched runs: with `batch_axis` set, the trainer is meant to run under
 `jax.vmap(..., axis_name=batch_axis)` (see `vmap_runs`). The decision to do the expensive
@@ -25,17 +26,20 @@ from gmbcd_jax.agents.sac import sac_init, sac_train, select_action
 from gmbcd_jax.buffers import (RingBuffer, Transition, buffer_add_batch, buffer_clear, buffer_init,
                                buffer_sample, buffer_sample_mixed, transition_zeros)
 from gmbcd_jax.config import Config
-from gmbcd_jax.detection.cusum import CusumParams
-from gmbcd_jax.detection.library import (Library, detect_step, library_init, live_slot,
+from gmbcd_jax.detection.cusum import (CALIBRATIONS, CusumParams, calibrated_var, context_gaussians,
+                                       evidence)
+from gmbcd_jax.detection.library import (Library, detect_step, library_init, live_slot, oracle_switch,
                                          record_transition, set_live_fields, slot_init)
 from gmbcd_jax.envs.halfcheetah import EnvState, NonStationaryHalfCheetah
 from gmbcd_jax.envs.schedules import Scenario, params_at
 from gmbcd_jax.models.ensemble import EnsembleState, ensemble_init
 from gmbcd_jax.models.training import all_valid, d_sub, make_fit
 from gmbcd_jax.rollouts.m2ac import m2ac_rollout
+from gmbcd_jax.trainer.evaluate import evaluate_policy
 
 # Bits of EpisodeMetrics.nonfinite: which component produced a NaN or Inf.
 FAULT_BITS = {"env": 1, "model": 2, "rollouts": 4, "sac": 8}
+EVAL_SEED = 1_000_000  # evaluation episodes start from reset(fold_in(key(EVAL_SEED), episode)) in every run
 
 
 @struct.dataclass
@@ -48,6 +52,7 @@ class TrainParams:
     eta_bounds: jax.Array
     eta_values: jax.Array
     rollout_start: jax.Array
+    new_context_steps: jax.Array  # schedule counter of a new context
     real_ratio: jax.Array
     learning_starts: jax.Array
     random_steps: jax.Array
@@ -91,6 +96,7 @@ class RunState:
     sim: RingBuffer            # D_sim
     spare_cusum: EnsembleState  # [K_max] fresh CUSUM models, drawn at init, for new contexts
     record: Transition         # real transitions of the record window (Figure 4)
+    slot_truth: jax.Array      # [K_max] true context id of each slot (cusum.oracle; -1: none)
     events: EventLog
     acc: dict                  # ACCUM: this episode's sums
     totals: dict               # run totals: fits, rollouts, sac_updates
@@ -123,6 +129,9 @@ class EpisodeMetrics:
     alpha: jax.Array
     entropy: jax.Array
     nonfinite: jax.Array
+    eval_return: jax.Array     # deterministic evaluation episode after this one (NaN: none, eval_every)
+    eval_velocity: jax.Array   # its mean x-velocity
+    trace: dict | None = None  # Config.trace_detection: per-step detector evidence (detection_trace)
 
 
 class Trainer(NamedTuple):
@@ -132,6 +141,12 @@ class Trainer(NamedTuple):
     init: Callable[[jax.Array, Scenario], RunState]
     run_chunk: Callable[..., tuple[RunState, EpisodeMetrics]]
     train: Callable[[jax.Array, Scenario], tuple[RunState, EpisodeMetrics]]
+
+
+def schedule_counter(lib: Library) -> jax.Array:
+    """The live context's schedule counter (F, eta, rollout start, horizon ramp): its start plus
+    its real samples."""
+    return lib.slots.schedule_start[lib.z] + lib.slots.steps[lib.z]
 
 
 def schedule_value(bounds: jax.Array, values: jax.Array, n: jax.Array) -> jax.Array:
@@ -149,6 +164,19 @@ def rollout_horizon(ramp: jax.Array, h_max: int, n: jax.Array) -> jax.Array:
 
 def _select(pred, new, old):
     return jax.tree.map(lambda a, b: jnp.where(pred, a, b), new, old)
+
+
+def detection_trace(ens_cfg, lib: Library, tr: Transition, truth) -> dict:
+    """What the detector sees at one transition, before it decides (benchmarks/detector.py replays
+    it): every slot's Evidence under each of CALIBRATIONS ([K_max, modes, 2 blocks] per field),
+    each slot's ensemble disagreement, real samples and activity, the live slot and the true id."""
+    y, mu, var, disagreement = context_gaussians(ens_cfg, lib.slots.cusum_model, tr.obs, tr.action,
+                                                 tr.reward, tr.next_obs)
+    calib = lib.slots.cusum_model.calibration
+    ev = [evidence(y, mu, calibrated_var(var, calib, m)) for m in range(len(CALIBRATIONS))]
+    stacked = {f: jnp.stack([getattr(e, f) for e in ev], axis=1) for f in ("loglik", "logvar", "var")}
+    return dict(stacked, disagreement=disagreement, steps=lib.slots.steps, active=lib.active, z=lib.z,
+                truth=jnp.asarray(truth, jnp.int32))
 
 
 def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
@@ -176,13 +204,13 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
             f_values=jnp.asarray(sched.f_values, jnp.int32),
             eta_bounds=jnp.asarray(sched.eta_bounds, jnp.int32).reshape(-1),
             eta_values=jnp.asarray(sched.eta_values, jnp.float32),
-            rollout_start=jnp.int32(sched.rollout_start), real_ratio=jnp.float32(sched.real_ratio),
+            rollout_start=jnp.int32(sched.rollout_start),
+            new_context_steps=jnp.int32(sched.new_context_steps), real_ratio=jnp.float32(sched.real_ratio),
             learning_starts=jnp.int32(sched.learning_starts), random_steps=jnp.int32(sched.random_steps),
             horizon_ramp=jnp.asarray(sched.horizon_ramp, jnp.int32),
             sac_every=jnp.int32(max(sched.sac_every, 1)))
 
     def init(key: jax.Array, scenario: Scenario) -> RunState:
-        del scenario  # the state's shapes do not depend on it
         k_env, k_roll, k_cusum, k_sac, k_spare, key = jax.random.split(key, 6)
         rollout_model = ensemble_init(k_roll, ens_cfg)
         cusum_model = rollout_model if cfg.shared_model else ensemble_init(k_cusum, ens_cfg)
@@ -196,25 +224,28 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
             sim=buffer_init(sched.sim_capacity if cfg.uses_models else 1, obs_dim, act_dim),
             spare_cusum=jax.vmap(lambda k: ensemble_init(k, ens_cfg))(jax.random.split(k_spare, cfg.k_max)),
             record=transition_zeros(obs_dim, act_dim, (cfg.record_length,)),
+            slot_truth=jnp.full(cfg.k_max, -1, jnp.int32).at[0].set(params_at(scenario, 0)[1]),
             events=EventLog(zi, zi, zi, zi.astype(bool), zi.astype(bool), jnp.int32(0)),
             acc=accum_zeros(), totals={k: jnp.int32(0) for k in ("fits", "rollouts", "sac_updates")})
 
     # ---- the model player and the policy player ------------------------------------------------
 
     def model_period(rs: RunState, p: TrainParams, due: jax.Array) -> RunState:
-        """The model player's best response, then M2AC rollouts into D_sim (once started)."""
+        """The model player's best response, then M2AC rollouts into D_sim (once started); the
+        rollout model and the rollouts wait for learning_starts real samples of the context."""
         lib, acc = rs.lib, rs.acc
         slot = live_slot(lib)
         k_fit, k_fit_c, k_roll = jax.random.split(jax.random.fold_in(rs.key, 7), 3)
-        n = slot.steps
-        started = n >= p.rollout_start
+        n = schedule_counter(lib)
+        warm = slot.steps >= p.learning_starts
+        started = (n >= p.rollout_start) & warm
         data_all, mask_all = all_valid(slot.data)
         if cfg.shared_model:  # MBCD: one model on all of D_z plays both roles
             rollout_model, info = fit(k_fit, slot.cusum_model, data_all, mask_all & due)
             cusum_model, info_c = rollout_model, info
         else:  # the model player's best response on D_sub; the CUSUM model on all of D_z
             data_sub, mask_sub = d_sub(slot.data, sched.d_sub_size)
-            rollout_model, info = fit(k_fit, slot.rollout_model, data_sub, mask_sub & due)
+            rollout_model, info = fit(k_fit, slot.rollout_model, data_sub, mask_sub & due & warm)
             cusum_model, info_c = slot.cusum_model, info
             if cfg.uses_detection:
                 cusum_model, info_c = fit(k_fit_c, slot.cusum_model, data_all, mask_all & due)
@@ -240,6 +271,7 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
 
         sim, roll_m = cond_any(due & started, rollout, (rs.sim, jnp.zeros(3)))
         faults |= jnp.where(jnp.isfinite(roll_m).all(), 0, FAULT_BITS["rollouts"])
+        started = due & started
         acc = accum_add(acc, n_fits=jnp.int32(1), fit_epochs=info.epochs,
                         holdout_nll=info.holdout_nll.mean(), fit_epochs_cusum=info_c.epochs,
                         holdout_nll_cusum=info_c.holdout_nll.mean(), n_rollouts=started.astype(jnp.int32),
@@ -255,9 +287,9 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
         (plus real_ratio of real data) once rollouts run, on real data before."""
         lib, acc = rs.lib, rs.acc
         slot = live_slot(lib)
-        n = slot.steps
+        n = schedule_counter(lib)
         eta = schedule_value(p.eta_bounds, p.eta_values, n)
-        n_updates = jnp.where(due & (n >= p.learning_starts), jnp.round(eta * period).astype(jnp.int32), 0)
+        n_updates = jnp.where(due & (slot.steps >= p.learning_starts), jnp.round(eta * period).astype(jnp.int32), 0)
         use_sim = (n >= p.rollout_start) & (rs.sim.count > 0) if cfg.uses_models else jnp.bool_(False)
         real_share = jnp.where(use_sim, p.real_ratio, 1.0)
 
@@ -281,7 +313,7 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
         if cfg.uses_models:
             rs = model_period(rs, p, due)
         if not sched.sac_every:
-            f = schedule_value(p.f_bounds, p.f_values, live_slot(rs.lib).steps)
+            f = schedule_value(p.f_bounds, p.f_values, schedule_counter(rs.lib))
             rs = policy_period(rs, p, due, f)
         return rs.replace(lib=set_live_fields(rs.lib, since_train=jnp.int32(0)))  # D_z is never written here
 
@@ -296,17 +328,23 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
         action = jnp.where(rs.t < p.random_steps,
                            jax.random.uniform(k_random, (act_dim,), minval=-1.0, maxval=1.0),
                            select_action(sac_cfg, policy, obs, k_act))
-        env_params, _ = params_at(p.scenario, rs.t)
+        env_params, truth = params_at(p.scenario, rs.t)
         env_state, info = env.step(rs.env_state, action, env_params)
         tr = Transition(obs=obs, action=action, reward=info.reward, next_obs=env_state.obs)
         acc = accum_add(rs.acc, ret=info.reward,
                         abs_vel_err=jnp.abs(info.x_velocity - env_params.target_velocity))
         acc["nonfinite"] = acc["nonfinite"] | jnp.where(jnp.isfinite(env_state.obs).all(), 0, FAULT_BITS["env"])
-        sim, events = rs.sim, rs.events
+        sim, events, recalled, slot_truth = rs.sim, rs.events, jnp.bool_(False), rs.slot_truth
+        trace = detection_trace(ens_cfg, lib, tr, truth) if cfg.trace_detection else None
         if cfg.uses_detection:
             z_old = lib.z
             fresh = jax.tree.map(lambda x: x[jnp.minimum(lib.n_contexts, cfg.k_max - 1)], rs.spare_cusum)
-            lib, ev = detect_step(ens_cfg, lib, tr, fresh, rs.t, p.cusum)
+            if cfg.cusum.oracle:
+                lib, ev, slot_truth = oracle_switch(lib, slot_truth, truth, fresh, rs.t, p.cusum,
+                                                    p.new_context_steps)
+            else:
+                lib, ev = detect_step(ens_cfg, lib, tr, fresh, rs.t, p.cusum, p.new_context_steps)
+            recalled = ev.switched & ~ev.was_new
             sim = buffer_clear(sim, ev.switched)  # D_model <- {}
             logged = ev.switched | ev.full
             at = jnp.where(logged, events.n, cfg.max_events)  # out of range: dropped
@@ -324,18 +362,37 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
                            rs.t - cfg.record_start, cfg.record_length)
             record = jax.tree.map(lambda d, x: d.at[at].set(x, mode="drop"), record, tr)
         rs = rs.replace(key=key, t=rs.t + 1, env_state=env_state, lib=lib, sim=sim,
-                        record=record, events=events, acc=acc)
-        f = schedule_value(p.f_bounds, p.f_values, lib.slots.steps[lib.z])
+                        record=record, slot_truth=slot_truth, events=events, acc=acc)
+        f = schedule_value(p.f_bounds, p.f_values, schedule_counter(lib))
         due = rs.t % f == 0 if sched.clock == "global" else lib.slots.since_train[lib.z] >= f
+        if sched.train_on_recall:
+            due = due | recalled
         rs = jax.lax.cond(any_run(due), lambda r: _select(due, train_period(r, p, due), r),
                           lambda r: r, rs)
         if sched.sac_every:  # SAC on its own period (global clock)
             due = rs.t % p.sac_every == 0
             rs = jax.lax.cond(any_run(due), lambda r: _select(due, policy_period(r, p, due, p.sac_every), r),
                               lambda r: r, rs)
-        return rs
+        return rs, trace
 
     # ---- episodes and chunks --------------------------------------------------------------------
+
+    def evaluate(rs: RunState, p: TrainParams):
+        """(return, mean x-velocity) of one deterministic episode of the live policy in the true
+        context of the run's last step, every cfg.eval_every episodes (else NaN)."""
+        nan = jnp.full((), jnp.nan, jnp.float32)
+        if not cfg.eval_every:
+            return nan, nan
+        due = (rs.episode + 1) % cfg.eval_every == 0
+
+        def episode(r):
+            policy = jax.tree.map(lambda x: x[r.lib.z], r.lib.slots.agent.policy_params)
+            key = jax.random.fold_in(jax.random.key(EVAL_SEED), r.episode)
+            rewards, velocity = evaluate_policy(env, sac_cfg, policy, key, params_at(p.scenario, r.t - 1)[0])
+            return rewards.sum(), velocity.mean()
+
+        ret, vel = jax.lax.cond(any_run(due), episode, lambda r: (nan, nan), rs)
+        return jnp.where(due, ret, nan), jnp.where(due, vel, nan)
 
     def run_episode(rs: RunState, p: TrainParams):
         key, k_reset = jax.random.split(rs.key)
@@ -343,10 +400,11 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
         rs = rs.replace(key=key, env_state=env.reset(k_reset), acc=accum_zeros())
 
         def block(r, _):
-            r = jax.lax.scan(lambda x, _: (env_step(x, p), None), r, None, length=cfg.metrics_block)[0]
-            return r, (r.lib.z, params_at(p.scenario, r.t - 1)[1])
+            r, trace = jax.lax.scan(lambda x, _: env_step(x, p), r, None, length=cfg.metrics_block)
+            return r, (r.lib.z, params_at(p.scenario, r.t - 1)[1], trace)
 
-        rs, (z_blocks, truth_blocks) = jax.lax.scan(block, rs, None, length=blocks)
+        rs, (z_blocks, truth_blocks, trace) = jax.lax.scan(block, rs, None, length=blocks)
+        eval_return, eval_velocity = evaluate(rs, p)
         a = rs.acc
         per = lambda k, n: a[k] / jnp.maximum(a[n], 1)  # mean over the episode's fits, calls, ...
         m = EpisodeMetrics(
@@ -361,7 +419,9 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
             sim_reward=per("sim_reward", "n_rollouts"), horizon=per("horizon", "n_rollouts"),
             n_sac_updates=a["n_sac_updates"], q_loss=per("q_loss", "n_sac_calls"),
             policy_loss=per("policy_loss", "n_sac_calls"), alpha=per("alpha", "n_sac_calls"),
-            entropy=per("entropy", "n_sac_calls"), nonfinite=a["nonfinite"])
+            entropy=per("entropy", "n_sac_calls"), nonfinite=a["nonfinite"],
+            eval_return=eval_return, eval_velocity=eval_velocity,
+            trace=jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), trace))
         return rs.replace(episode=rs.episode + 1), m
 
     def run_chunk(rs: RunState, p: TrainParams, n_episodes: int):

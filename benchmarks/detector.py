@@ -1,0 +1,241 @@
+"""The detector's benchmark (issue 32): false alarms, detection delays and recalls of CUSUM variants.
+
+`record` trains an algorithm (game_mbcd by default) at a preset on scenario families x seeds as one
+vmapped batch with perfect detection (`cusum.oracle`: each true context gets its own library slot,
+switched at the true change points) and `Config.trace_detection`, and saves every run's per-step
+detector evidence (`train.detection_trace`: every slot's per-block log-likelihoods under each
+calibration, the gate's inputs, the live slot, the true context id).
+
+`replay` runs detector variants (values of `cusum.*`, traced) over that evidence with the trainer's
+own CUSUM functions, every run x variant as one vmapped scan. A variant starts on the run's first
+slot; at each of its alarms it scores the alarm and then takes the true context's slot (the one
+the oracle holds), so every alarm is judged on the models a perfectly segmented run has: the
+first alarm in a true context after its change is that change's detection (delay; a first visit
+should open a new context, a revisit recall the context's slot), any other alarm is a false one.
+Until a variant's first alarm its statistic is exactly the closed-loop detector's on the same run
+(tests/test_benchmarks.py checks it); after that it is an open-loop estimate: in a real run a
+detection moves data and models. Run the chosen default in the loop to confirm (make experiment).
+
+    python -m benchmarks.detector record --preset quick --seeds 8 --out runs/detector
+    python -m benchmarks.detector replay --out runs/detector           # the table, detector.json
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import itertools
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gmbcd_jax.config import make_config, to_dict
+from gmbcd_jax.detection.cusum import (CALIBRATIONS, CusumConfig, Evidence, cusum_decide,
+                                       cusum_statistics, hypothesis_log_likelihoods)
+from gmbcd_jax.envs import schedules
+from gmbcd_jax.trainer.runner import BatchRun
+
+FAMILIES = ("stationary", "cycle", "random")
+PAD = 11            # contexts per scenario (the random family's 6 stationary + 5 placeholders)
+RANDOM = dict(n_stationary=6, min_duration=7000, max_duration=13000, p_drift=0.0)
+DELAY_OK = 200      # the target: every change found within this many steps
+TRACE_FIELDS = ("loglik", "logvar", "var", "disagreement", "steps", "active", "z", "truth")
+
+
+def scenario(family: str, seed: int, steps: int) -> schedules.Scenario:
+    """The family's scenario for a seed, padded to PAD contexts (random: its own change points and
+    revisits per seed, contexts of 7-13K steps from the healthy, leg, 3 m/s and wind pool)."""
+    if family == "random":  # 2 * n_stationary - 1 = PAD contexts (no drift: zero-length placeholders)
+        return schedules.random_scenario(jax.random.key(10_000 + seed), **RANDOM)
+    return schedules.builtin(family, steps, pad_to=PAD)
+
+
+def record(algorithm: str, preset: str, families, seeds, steps: int, out: str, overrides=None,
+           log=print) -> None:
+    """Trains families x seeds with the oracle and saves each run's trace to out/<family>_<seed>.npz."""
+    over = dict(overrides or {})
+    cusum = {**over.get("cusum", {}), "oracle": True}
+    cfg = make_config(algorithm, preset, {**over, "total_steps": steps, "trace_detection": True,
+                                          "cusum": cusum})
+    runs = [(f, s) for f in families for s in seeds]
+    batch = BatchRun(cfg, [scenario(f, s, steps) for f, s in runs], [s for _, s in runs])
+    chunk = batch.chunk(cfg.chunk_episodes)
+    state, parts, t0 = batch.init(), [], time.perf_counter()
+    for done in range(cfg.chunk_episodes, cfg.n_episodes + 1, cfg.chunk_episodes):
+        state, m = chunk(state, batch.params)
+        parts.append({k: np.asarray(v).reshape((len(batch.seeds), -1) + v.shape[3:])
+                      for k, v in jax.device_get(m.trace).items()})
+        log(f"[detector] {done * cfg.episode_length} steps, {time.perf_counter() - t0:.0f} s")
+    os.makedirs(out, exist_ok=True)
+    for r, (family, seed) in enumerate(runs):
+        np.savez_compressed(os.path.join(out, f"{family}_{seed}.npz"),
+                            **{k: np.concatenate([p[k][r] for p in parts]) for k in TRACE_FIELDS})
+    meta = {"algorithm": algorithm, "preset": preset, "steps": steps, "runs": runs,
+            "config": to_dict(cfg), "device": jax.devices()[0].device_kind,
+            "wall_s": round(time.perf_counter() - t0, 1)}
+    with open(os.path.join(out, "meta.json"), "w") as f:
+        json.dump(meta, f, indent=1)
+
+
+def variant_params(base: CusumConfig, variant: dict):
+    """The traced CusumParams of a variant (a dict of cusum fields over base)."""
+    cfg = dataclasses.replace(base, **variant)
+    cfg.validate()
+    return cfg.params()
+
+
+def _replay_one(trace: dict, params, obs_dim: int):
+    """Alarms of one variant on one run's trace: per step (alarm, target, live slot)."""
+    k_max = trace["active"].shape[-1]
+
+    def step(carry, x):
+        W, z = carry
+        mode = params.calibration
+        ev = Evidence(loglik=x["loglik"][:, mode], logvar=x["logvar"][:, mode], var=x["var"][:, mode],
+                      obs_dim=obs_dim)
+        known, new = hypothesis_log_likelihoods(ev, z, params)
+        gate = (x["steps"][z] > params.min_steps) & (x["disagreement"][z] < params.disagreement_gate)
+        W = cusum_statistics(W, known, new, x["active"], z, gate, params)
+        W, alarm, target = cusum_decide(W, z, params.h)
+        return (W, jnp.where(alarm, x["next_z"], z)), (alarm, target, z)
+
+    xs = {**trace, "next_z": jnp.concatenate([trace["z"][1:], trace["z"][-1:]])}
+    return jax.lax.scan(step, (jnp.zeros(k_max + 1), trace["z"][0]), xs)[1]
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def replay_runs(traces: dict, params, obs_dim: int):
+    """traces [R, T, ...], params [V] -> (alarm, target, live slot), each [V, R, T]."""
+    return jax.vmap(lambda p: jax.vmap(lambda t: _replay_one(t, p, obs_dim))(traces))(params)
+
+
+def score(alarm: np.ndarray, target: np.ndarray, truth: np.ndarray, z_oracle: np.ndarray,
+          k_max: int) -> dict:
+    """One run's alarms against its true change points: per change (step, delay or None, revisit,
+    right: opened new on a first visit / recalled the truth's slot on a revisit), false alarms."""
+    t_change = np.flatnonzero(truth[1:] != truth[:-1]) + 1
+    bounds = list(t_change) + [len(truth)]
+    alarms = np.flatnonzero(alarm)
+    seen, changes, detecting = {int(truth[0])}, [], set()
+    for c, end in zip(t_change, bounds[1:]):
+        revisit = int(truth[c]) in seen
+        seen.add(int(truth[c]))
+        hit = alarms[(alarms >= c) & (alarms < end)]
+        want = int(z_oracle[min(c + 1, len(truth) - 1)]) if revisit else k_max
+        if hit.size:
+            detecting.add(int(hit[0]))
+        changes.append({"step": int(c), "delay": int(hit[0] - c) if hit.size else None, "revisit": revisit,
+                        "right": bool(hit.size and int(target[hit[0]]) == want)})
+    false = [int(a) for a in alarms if int(a) not in detecting]
+    return {"changes": changes, "false_alarms": len(false), "false_alarm_steps": false[:20]}
+
+
+def summarize(scores: list[dict], steps: int) -> dict:
+    """Per variant x family: false alarms per 60K steps (mean, max over runs), delays and shares."""
+    changes = [c for s in scores for c in s["changes"]]
+    delays = [c["delay"] for c in changes if c["delay"] is not None]
+    fa = np.array([s["false_alarms"] for s in scores], float) * 60000 / steps
+    first = [c for c in changes if not c["revisit"]]
+    rev = [c for c in changes if c["revisit"]]
+    share = lambda xs, f: float(np.mean([f(x) for x in xs])) if xs else None
+    return {"runs": len(scores), "false_alarms_per_60k_mean": float(fa.mean()),
+            "false_alarms_per_60k_max": float(fa.max()), "runs_with_false_alarm": int((fa > 0).sum()),
+            "changes": len(changes), "found": len(delays),
+            "found_within_200": share(changes, lambda c: c["delay"] is not None and c["delay"] <= DELAY_OK),
+            "delay_median": float(np.median(delays)) if delays else None,
+            "delay_max": int(max(delays)) if delays else None,
+            "new_on_first_visit": share(first, lambda c: c["right"]),
+            "revisits": len(rev), "recalled": share(rev, lambda c: c["right"])}
+
+
+def meets_target(row: dict) -> bool:
+    """0 false alarms on every run, every change found within 200 steps, every revisit recalled."""
+    return (row["runs_with_false_alarm"] == 0 and row["found_within_200"] in (None, 1.0)
+            and row["recalled"] in (None, 1.0))
+
+
+GRID = {"new_shift": ("joint", "per_block"), "calibration": CALIBRATIONS, "new_cost": (0.0, 2.0, 5.0),
+        "recall_cost": (0.0, 2.0, 5.0), "llr_clip": (0.0, 10.0)}
+
+
+def replay(out: str, grid: dict | None = None, log=print) -> dict:
+    """Every variant of the grid (the product of its values over the recorded preset's cusum
+    settings) on every recorded run; writes out/detector.json and returns it."""
+    with open(os.path.join(out, "meta.json")) as f:
+        meta = json.load(f)
+    base = CusumConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in meta["config"]["cusum"].items()
+                          if k not in ("oracle",)})
+    grid = grid or GRID
+    variants = [dict(zip(grid, vals)) for vals in itertools.product(*grid.values())]
+    runs = [tuple(r) for r in meta["runs"]]
+    traces = [dict(np.load(os.path.join(out, f"{f}_{s}.npz"))) for f, s in runs]
+    stacked = {k: jnp.asarray(np.stack([t[k] for t in traces])) for k in TRACE_FIELDS}
+    params = jax.tree.map(lambda *x: jnp.stack(x), *[variant_params(base, v) for v in variants])
+    obs_dim = int(meta["config"]["model"]["obs_dim"])
+    t0 = time.perf_counter()
+    alarm, target, _ = (np.asarray(x) for x in replay_runs(stacked, params, obs_dim))
+    log(f"[detector] {len(variants)} variants x {len(runs)} runs replayed in {time.perf_counter() - t0:.1f} s")
+    k_max = stacked["active"].shape[-1]
+    rows = []
+    for v, variant in enumerate(variants):
+        per_run = [score(alarm[v, r], target[v, r], traces[r]["truth"], traces[r]["z"], k_max)
+                   for r in range(len(runs))]
+        for family in dict.fromkeys(f for f, _ in runs):
+            mine = [p for p, (f, _) in zip(per_run, runs) if f == family]
+            rows.append({"variant": variant, "family": family, **summarize(mine, meta["steps"]),
+                         "per_run": mine})
+    result = {"meta": {k: meta[k] for k in ("algorithm", "preset", "steps", "runs", "device")},
+              "base": {k: getattr(base, k) for k in ("h", "delta", "min_steps", "disagreement_gate",
+                                                     "density_floor")}, "rows": rows}
+    with open(os.path.join(out, "detector.json"), "w") as f:
+        json.dump(result, f, indent=1)
+    return result
+
+
+def table(result: dict, only=None) -> str:
+    """Markdown: one line per variant x family (only: a predicate on the variant)."""
+    keys = list(result["rows"][0]["variant"]) if result["rows"] else []
+    head = ("| " + " | ".join(keys) + " | family | false alarms / 60K (mean, max) | "
+            "found ≤ 200 | delay median (max) | new on first visit | revisits recalled |")
+    lines = [head, "|---" * (head.count("|") - 1) + "|"]
+    pct = lambda x: "-" if x is None else f"{100 * x:.0f}%"
+    for r in result["rows"]:
+        v = r["variant"]
+        if only and not only(v):
+            continue
+        lines.append("| " + " | ".join(f"{v[k]:g}" if isinstance(v[k], float) else str(v[k]) for k in keys)
+                     + f" | {r['family']} | {r['false_alarms_per_60k_mean']:.2f}, {r['false_alarms_per_60k_max']:.0f} | "
+                     f"{pct(r['found_within_200'])} | {r['delay_median'] if r['delay_median'] is not None else '-'} "
+                     f"({r['delay_max'] if r['delay_max'] is not None else '-'}) | {pct(r['new_on_first_visit'])} | "
+                     f"{pct(r['recalled'])} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    from benchmarks.run import set_overrides
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    rec = sub.add_parser("record")
+    rec.add_argument("--algorithm", default="game_mbcd")
+    rec.add_argument("--preset", default="quick")
+    rec.add_argument("--families", default=",".join(FAMILIES))
+    rec.add_argument("--seeds", type=int, default=8)
+    rec.add_argument("--steps", type=int, default=60000)
+    rec.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE")
+    rep = sub.add_parser("replay")
+    for p in (rec, rep):
+        p.add_argument("--out", default=os.path.join("runs", "detector"))
+    a = ap.parse_args(argv)
+    if a.cmd == "record":
+        record(a.algorithm, a.preset, a.families.split(","), list(range(a.seeds)), a.steps, a.out,
+               set_overrides(a.set))
+    res = replay(a.out)
+    print(table(res))
+
+
+if __name__ == "__main__":
+    main()
