@@ -17,9 +17,14 @@ EP = 100  # tiny preset episode length
 # the first 1000 steps after min_steps are a stationary stretch as long as the changed one.
 # These 32 x 32 models are too uncertain for the public code's gate and floor: their members'
 # spread is above 0.5 once the change moves the states, and their variance puts the "new"
-# Gaussian's density below 1e-8, so neither is used here. RECALL_SEEDS run with the defaults
-# (per-block "new" hypothesis, recall_cost), JOINT_SEEDS in the same batch with the public code's
-# joint "new" hypothesis, which does not see this reward change within DELAY steps.
+# Gaussian's density below 1e-8, so neither is used here; without the floor, a young context's
+# CUSUM model (900 samples, under-fit at 30 epochs) meets single steps with log-ratios in the
+# hundreds, which llr_clip = 10 bounds (no switch in fewer than h / 10 = 10 steps). RECALL_SEEDS run
+# with the per-block "new" hypothesis, JOINT_SEEDS in the same batch with the public code's joint
+# one, which does not see this reward change within DELAY steps. Seen (6 seeds in one batch of
+# 24): the jump detected after 10 steps and context 0 recalled after 10 on every seed; max W before
+# the jump, in context 1 and after the recall at most 19, 61 and 13 (without the clip and with
+# min_steps 700: a false recall 820 steps into context 1 on 1 seed of 6).
 RECUR = [{"duration": 1700}, {"duration": 1000, "target_velocity": 3.0},
          {"duration": 1000, "target_velocity": 1.5}]
 JUMP, BACK, DELAY = 1700, 2700, 20  # change points and the detection delay allowed
@@ -29,8 +34,8 @@ DETECT = {"total_steps": 3700, "chunk_episodes": 5,
           "m2ac": {"n_starts": 256},
           "sac": {"hidden": [64, 64], "batch_size": 64, "init_alpha": 0.1},
           "schedule": {"eta_values": [2.0]},
-          "cusum": {"min_steps": 700, "k_max": 3, "h": 100.0, "disagreement_gate": 1e6,
-                    "density_floor": 0.0}}
+          "cusum": {"min_steps": 900, "k_max": 3, "h": 100.0, "disagreement_gate": 1e6,
+                    "density_floor": 0.0, "llr_clip": 10.0}}
 
 
 def _rows(path):
