@@ -35,7 +35,7 @@ import numpy as np
 
 from gmbcd_jax.config import make_config, to_dict
 from gmbcd_jax.detection.cusum import (CALIBRATIONS, CusumConfig, Evidence, cusum_decide,
-                                       cusum_statistics, hypothesis_log_likelihoods)
+                                       cusum_gate, cusum_statistics, hypothesis_log_likelihoods)
 from gmbcd_jax.envs import schedules
 from gmbcd_jax.trainer.runner import BatchRun
 
@@ -98,7 +98,7 @@ def _replay_one(trace: dict, params, obs_dim: int):
         ev = Evidence(loglik=x["loglik"][:, mode], logvar=x["logvar"][:, mode], var=x["var"][:, mode],
                       obs_dim=obs_dim)
         known, new = hypothesis_log_likelihoods(ev, z, params)
-        gate = (x["steps"][z] > params.min_steps) & (x["disagreement"][z] < params.disagreement_gate)
+        gate = cusum_gate(x["steps"][z], x["disagreement"][z], params)
         W = cusum_statistics(W, known, new, x["active"], z, gate, params)
         W, alarm, target = cusum_decide(W, z, params.h)
         return (W, jnp.where(alarm, x["next_z"], z)), (alarm, target, z)

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from gmbcd_jax.models.ensemble import (LOG_2PI, VAR_EPS, EnsembleConfig, EnsembleState, combine,
-                                       ensemble_apply, model_targets)
+                                       ensemble_apply, gaussian_log_prob, model_targets)
 from gmbcd_jax.validation import ConfigError, check_choice, check_number
 
 NEW_MODES = ("std", "var")
@@ -158,8 +158,9 @@ def block_sums(x) -> jax.Array:
 
 def evidence(y, mu, var) -> Evidence:
     """The block sums of log N(y; mu, var), log var and var (per output dims on the last axis)."""
-    return Evidence(loglik=block_sums(-0.5 * ((y - mu) ** 2 / var + jnp.log(var) + LOG_2PI)),
-                    logvar=block_sums(jnp.log(var)), var=block_sums(var), obs_dim=y.shape[-1] - 1)
+    per_dim = gaussian_log_prob(y[..., None], mu[..., None], var[..., None])
+    return Evidence(loglik=block_sums(per_dim), logvar=block_sums(jnp.log(var)), var=block_sums(var),
+                    obs_dim=y.shape[-1] - 1)
 
 
 def calibrated_var(var, calibration, mode) -> jax.Array:
@@ -225,6 +226,12 @@ def context_log_likelihoods(ens_cfg: EnsembleConfig, cusum_models: EnsembleState
     var = calibrated_var(var, cusum_models.calibration, params.calibration)
     known, new = hypothesis_log_likelihoods(evidence(y, mu, var), z, params)
     return known, new, disagreement[z]
+
+
+def cusum_gate(steps, disagreement, params: CusumParams) -> jax.Array:
+    """W moves only while the live context holds more than min_steps samples and its CUSUM
+    ensemble's disagreement is below the gate (steps, disagreement: the live slot's)."""
+    return (steps > params.min_steps) & (disagreement < params.disagreement_gate)
 
 
 def cusum_statistics(W, loglik_known, loglik_new, active, z, gate_open,

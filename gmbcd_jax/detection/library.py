@@ -15,7 +15,7 @@ from flax import struct
 
 from gmbcd_jax.buffers import RingBuffer, Transition, buffer_drop_last, buffer_init
 from gmbcd_jax.detection.cusum import (CusumParams, context_log_likelihoods, cusum_decide,
-                                       cusum_statistics)
+                                       cusum_gate, cusum_statistics)
 from gmbcd_jax.models.ensemble import EnsembleConfig, EnsembleState
 
 
@@ -174,7 +174,7 @@ def detect_step(ens_cfg: EnsembleConfig, lib: Library, transition: Transition,
     tr, z = transition, lib.z
     loglik_known, loglik_new, disagreement = context_log_likelihoods(
         ens_cfg, lib.slots.cusum_model, tr.obs, tr.action, tr.reward, tr.next_obs, z, params)
-    gate_open = (lib.slots.steps[z] > params.min_steps) & (disagreement < params.disagreement_gate)
+    gate_open = cusum_gate(lib.slots.steps[z], disagreement, params)
     W = cusum_statistics(lib.W, loglik_known, loglik_new, lib.active, z, gate_open, params)
     W_reset, detected, target = cusum_decide(W, z, params.h)
     new = switch_context(lib.replace(W=W_reset), target, fresh_cusum_model, t, params, schedule_start)

@@ -219,9 +219,10 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
     per_change = [drop_and_recovery(t_end, ret, c["step"], c["post_end"], k, n_post) for c in changes]
     detections = [detection_delay(ev_step, ev_target, is_switch, c["step"], c["post_end"]) for c in changes]
     kinds = classify_switches(ev_step, changes, contexts, window, [d[1] for d in detections])[is_switch]
-    ev_ok = np.isfinite(ep["eval_return"].to_numpy(np.float64)) if "eval_return" in ep.columns else np.zeros(len(ep), bool)
-    ev_t, ev_ret = t_end[ev_ok], ep["eval_return"].to_numpy(np.float64)[ev_ok] if ev_ok.any() else np.zeros(0)
-    ev_vel = ep["eval_velocity"].to_numpy(np.float64)[ev_ok] if ev_ok.any() else np.zeros(0)
+    ev_ret, ev_vel = (ep[c].to_numpy(np.float64) if c in ep.columns else np.full(len(ep), np.nan)
+                      for c in ("eval_return", "eval_velocity"))
+    ev_ok = np.isfinite(ev_ret)
+    ev_t, ev_ret, ev_vel = t_end[ev_ok], ev_ret[ev_ok], ev_vel[ev_ok]
     before = lambda x, step: float(x[ev_t <= step][-1]) if np.any(ev_t <= step) else math.nan
     out = {
         "mean_return_per_context": mean_return_per_context(t_end, ret, contexts).tolist(),

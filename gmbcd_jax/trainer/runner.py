@@ -194,18 +194,18 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
 
 
 def _warn_full_library(state: RunState, seeds, cfg, label: str, warned: set) -> set:
-    """Says once per seed when its context library first refused a new context (the run goes on
-    in the live context; summary.md counts every refusal)."""
+    """Says once per run when its context library first refused a new context (the run goes on
+    in the live context; summary.md counts every refusal); warned holds the run indices."""
     full = np.asarray(state.lib.n_full_events)[:len(seeds)]
     for r in np.flatnonzero(full > 0):
-        if seeds[r] not in warned:
+        if r not in warned:
             ev = jax.device_get(jax.tree.map(lambda x: x[r], state.events))
             at = [int(s) for s, f in zip(ev.step[:min(int(ev.n), cfg.max_events)], ev.full) if f]
             print(f"[gmbcd_jax] warning: {label} seed {seeds[r]}: the context library is full "
                   f"(cusum.k_max = {cfg.cusum.k_max}); a new context detected at step "
                   f"{at[0] if at else '?'} was refused and the live one kept (cusum.full_library = "
                   f"{cfg.cusum.full_library!r}; 'recycle_lru' reuses the least recently used slot)")
-            warned = warned | {seeds[r]}
+            warned = warned | {int(r)}
     return warned
 
 
