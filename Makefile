@@ -21,8 +21,8 @@ install: $(STAMP)
 # The end-to-end trainer tests (the largest programs) run in a second process beside the rest, one
 # per core; their log follows the first's, and either failing fails the target.
 test: $(STAMP)
-	@JAX_PLATFORMS=cpu JAX_ENABLE_COMPILATION_CACHE=false $(PY) -m pytest tests/test_trainer.py > .pytest_trainer.log 2>&1 & trainer=$$!; \
-	JAX_PLATFORMS=cpu $(PY) -m pytest tests --ignore=tests/test_trainer.py; rest=$$?; \
+	@JAX_PLATFORMS=cpu JAX_ENABLE_COMPILATION_CACHE=false $(PY) -m pytest --durations=12 tests/test_trainer.py > .pytest_trainer.log 2>&1 & trainer=$$!; \
+	JAX_PLATFORMS=cpu $(PY) -m pytest --durations=12 tests --ignore=tests/test_trainer.py; rest=$$?; \
 	wait $$trainer; trained=$$?; cat .pytest_trainer.log; exit $$(( rest || trained ))
 
 experiment: $(STAMP)
