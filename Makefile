@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 NAME ?= drift_leg
-# Optional study arguments: SEEDS=n or A:B (seeds A..B-1, beside those in OUT) ALGOS=a,b STEPS=n PRESET=thesis|quick OUT=dir FORCE=1
+# Optional study arguments: SEEDS=n or A:B (seeds A..B-1, beside those in OUT) ALGOS=a,b STEPS=n PRESET=thesis|quick|tiny OUT=dir FORCE=1
 ARGS := $(if $(SEEDS),--seeds $(SEEDS)) $(if $(ALGOS),--algos $(ALGOS)) $(if $(STEPS),--steps $(STEPS)) \
         $(if $(PRESET),--preset $(PRESET)) $(if $(OUT),--out $(OUT)) $(if $(FORCE),--force)
 
@@ -18,11 +18,13 @@ $(STAMP): pyproject.toml constraints.txt
 
 install: $(STAMP)
 
-# The end-to-end trainer tests (the largest programs) run in a second process beside the rest, one
-# per core; their log follows the first's, and either failing fails the target.
+# The end-to-end trainer tests (the largest programs) and the sharding test run in a second process
+# beside the rest, one per core (about 17 and 15 minutes on a 2-core CPU); its log follows the
+# first's, and either failing fails the target.
+SECOND := tests/test_trainer.py tests/test_sharding.py
 test: $(STAMP)
-	@JAX_PLATFORMS=cpu JAX_ENABLE_COMPILATION_CACHE=false $(PY) -m pytest --durations=12 tests/test_trainer.py > .pytest_trainer.log 2>&1 & trainer=$$!; \
-	JAX_PLATFORMS=cpu $(PY) -m pytest --durations=12 tests --ignore=tests/test_trainer.py; rest=$$?; \
+	@JAX_PLATFORMS=cpu JAX_ENABLE_COMPILATION_CACHE=false $(PY) -m pytest --durations=12 $(SECOND) > .pytest_trainer.log 2>&1 & trainer=$$!; \
+	JAX_PLATFORMS=cpu $(PY) -m pytest --durations=12 tests $(addprefix --ignore=,$(SECOND)); rest=$$?; \
 	wait $$trainer; trained=$$?; cat .pytest_trainer.log; exit $$(( rest || trained ))
 
 experiment: $(STAMP)

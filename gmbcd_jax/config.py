@@ -215,8 +215,9 @@ PRESET_DEFAULTS: dict[str, dict] = {
               # abrupt_leg's change in 2-4 steps with no alarm before it (docs/RESULTS.md).
               "cusum": {"dataset_capacity": 60000, "k_max": 4, "disagreement_gate": 1.0,
                         "density_floor": 1e-30}},
-    # Test-sized: seconds per few thousand steps.
-    "tiny": {"env": {"episode_length": 100},
+    # Test-sized: seconds per few thousand steps. MuJoCo's C engine steps the physics: the same
+    # model, compiled in a third of MJX's time on a CPU (tests that check MJX set env.physics).
+    "tiny": {"env": {"episode_length": 100, "physics": "mujoco_c"},
              "total_steps": 1000, "chunk_episodes": 5, "metrics_block": 50,
              "model": {"n_members": 2, "hidden": [16, 16]},
              "fit": {"batch_size": 64, "max_epochs": 5, "max_holdout": 200},

@@ -2,7 +2,7 @@
 import pytest
 
 from gmbcd_jax.config import make_config
-from gmbcd_jax.validation import ConfigError, load_study
+from gmbcd_jax.validation import PRESETS, ConfigError, load_study
 
 BAD = [
     ({"model": {"n_membrs": 3}}, "model.n_membrs", "did you mean 'n_members'"),
@@ -71,7 +71,7 @@ def test_unknown_algorithm_preset_and_study():
 
 def test_presets_resolve_for_every_algorithm():
     for algo in ("game_mbcd", "mbcd", "pal", "sac"):
-        for preset in ("thesis", "quick", "tiny"):
+        for preset in PRESETS:
             cfg = make_config(algo, preset)
             assert cfg.algorithm == algo
     thesis = make_config("game_mbcd")
@@ -83,7 +83,7 @@ def test_presets_resolve_for_every_algorithm():
     assert (mbcd.m2ac.n_elites, thesis.m2ac.n_elites) == (2, 0)  # MBCD's code: its 2 elites
     # every model-based algorithm's fits stop on the holdout MSE (both public codes), at every preset
     assert {make_config(a, p).fit.stop_metric for a in ("game_mbcd", "mbcd", "pal")
-            for p in ("thesis", "quick", "tiny")} == {"mse"}
+            for p in PRESETS} == {"mse"}
     # Appendix B's F 10 -> 500 and eta 20 -> 2 at the public code's bounds; a new context's schedule
     # counter starts at 5000 (Game-MBCD's code), MBCD's at 0, and MBCD trains at once on a recall
     s = thesis.schedule
@@ -91,3 +91,4 @@ def test_presets_resolve_for_every_algorithm():
     assert (s.new_context_steps, s.train_on_recall) == (5000, False)
     assert (mbcd.schedule.new_context_steps, mbcd.schedule.train_on_recall) == (0, True)
     assert (thesis.sac.alpha_loss, thesis.env.ctrl_cost_on) == ("log_alpha", "applied")
+

@@ -234,6 +234,12 @@ def test_cusum_update_by_hand():
                              params.replace(llr_clip=jnp.float32(1.5)))
     np.testing.assert_allclose(W6, [0.0, 0.0, 0.0, 2.0])  # max(0, 1 - 1.5), 0.5 + min(5, 1.5)
     assert not sw
+    # the clip keeps the order: ratios 5 (slot 1) and 6 ("new") both move down by 6 - 1.5, where a
+    # plain clip would give both 1.5 (and slot 1, 1 + 1.5, the lead); slot 2's 10 is inactive
+    W8, sw, _ = cusum_update(W0, jnp.array([-1.0, 4.0, 9.0]), jnp.float32(5.0), active, 0, True,
+                             params.replace(llr_clip=jnp.float32(1.5)))
+    np.testing.assert_allclose(W8, [0.0, 1.5, 0.0, 2.0])  # 1 + (5 - 4.5), 0.5 + (6 - 4.5)
+    assert not sw
 
 
 def _alarms(new, ys, means, hs, params):

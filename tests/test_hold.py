@@ -30,11 +30,11 @@ def test_plan_runs_in_phases_with_timeouts_and_collect_packs_each_job_once(tmp_p
     out1 = tmp_path / "out1"
     first = _cli("collect", "--wait", "1", "--out", str(out1), "--dir", str(root))
     assert first.returncode == 0
-    # the worker runs on in its own session; wait for the plan's end
+    # the worker runs on in its own session; wait for the plan's end and its exit
     s = {"running": True}
     for _ in range(60):
         s = hold.status(str(root))
-        if all(r["state"] == "done" for r in s["jobs"]):
+        if all(r["state"] == "done" for r in s["jobs"]) and not s["running"]:  # the worker exited too
             break
         time.sleep(1)
     rows = {r["name"]: r for r in s["jobs"]}

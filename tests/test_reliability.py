@@ -1,5 +1,6 @@
 """Numerical faults stop loudly; killed runs and corrupted checkpoints resume exactly; outputs are safe."""
 import csv
+import dataclasses
 import json
 import os
 import pathlib
@@ -353,3 +354,23 @@ def test_suite_runs_its_studies_as_one_batch_and_writes_each_study(tmp_path):
         assert s["final_return"]["mean"] == pytest.approx(np.mean(last), rel=1e-6)
         assert len(json.loads((d / "experiment.json").read_text())["contexts"]) == (2 if name == "two_contexts" else 1)
     assert truth["two_contexts"] == {(False, "0"), (True, "1")} and truth["one_context"] == {(False, "0"), (True, "0")}
+
+
+def test_compiled_programs_of_older_configs_are_released():
+    """The runner keeps the programs of its JIT_CONFIGS most recent configs (each compiled
+    program holds memory mappings; a process keeping all of them met Linux's limit and aborted)."""
+    import gc
+    import weakref
+    base = make_config("sac", "tiny", TINY)
+    cfgs = [dataclasses.replace(base, total_steps=100 * (i + 1)) for i in range(runner.JIT_CONFIGS + 2)]
+    refs = []
+    for i, c in enumerate(cfgs):
+        fn = runner._jitted(c, "probe", lambda i=i: (lambda x: x + i))
+        assert int(fn(1)) == 1 + i  # compiled
+        refs.append(weakref.ref(fn))
+        del fn
+    runner._jitted(cfgs[-runner.JIT_CONFIGS], "probe", None)  # a hit: no build, most recent again
+    gc.collect()
+    alive = [r() is not None for r in refs]
+    assert alive == [False] * 2 + [True] * runner.JIT_CONFIGS, alive
+    assert list(runner._JIT_CACHE)[-1] == cfgs[-runner.JIT_CONFIGS]

@@ -12,7 +12,7 @@ SCRIPT = textwrap.dedent("""
     from gmbcd_jax.trainer import runner
     assert len(jax.devices()) == 4, jax.devices()
     out = sys.argv[1]
-    cfg = make_config("pal", "tiny", {"total_steps": 400, "chunk_episodes": 2})
+    cfg = make_config("pal", "tiny", {"total_steps": 400, "chunk_episodes": 2, "env": {"physics": "mjx"}})
     scn = schedules.from_contexts([{"duration": 200}, {"duration": 200, "target_velocity": 3.0}])
     sharded = runner.run(cfg, scn, [0, 1, 2, 3], out + "/sharded", progress=False)
     leaf = sharded.state.lib.slots.agent.log_alpha

@@ -45,7 +45,7 @@ class CusumParams:
     calibration: jax.Array        # int32: index of cusum.calibration in CALIBRATIONS
     new_cost: jax.Array           # nats charged to the "new" hypothesis every step
     recall_cost: jax.Array        # nats charged to every known hypothesis every step
-    llr_clip: jax.Array           # each step's log-ratio clipped to [-llr_clip, llr_clip]; 0 = none
+    llr_clip: jax.Array           # each step's best log-ratio at most llr_clip, order kept; 0 = none
     new_mode: str = struct.field(pytree_node=False, default="std")
     full_library: str = struct.field(pytree_node=False, default="stay")
 
@@ -73,8 +73,11 @@ class CusumConfig:
       beat the live one by more than this on average. Contexts that differ in the reward only
       share their dynamics, and there an older context's model (more data) beats a younger one's by
       a few nats a step whichever context is live; the cost keeps that from switching.
-    llr_clip: each step's log-ratio of every hypothesis to the live model is clipped to
-      [-llr_clip, llr_clip] (0: none), so no fewer than h / llr_clip steps can cross h.
+    llr_clip: bounds each step's log-ratios to the live model (0: none): every hypothesis moves
+      down by what the best one's ratio exceeds llr_clip by, then each is clipped to
+      [-llr_clip, llr_clip]. No fewer than h / llr_clip steps can cross h, and the clip keeps the
+      hypotheses' order (a plain clip makes every saturated one equal, and the target of a switch
+      a matter of float rounding).
     disagreement_gate: W moves only while the L2 norm over output dims of the live CUSUM
       ensemble's member-mean standard deviations is below it (public code's max_std).
     density_floor: added to every likelihood before the log (public code: 1e-8), which bounds
@@ -238,17 +241,19 @@ def cusum_statistics(W, loglik_known, loglik_new, active, z, gate_open,
                      params: CusumParams) -> jax.Array:
     """One step of eq. 15 on W [K_max + 1] (last = "new"); unchanged while the gate is closed.
 
-    The "new" hypothesis pays params.new_cost and every known one params.recall_cost; every ratio
-    is then clipped to [-llr_clip, llr_clip] (0: none).
+    The "new" hypothesis pays params.new_cost and every known one params.recall_cost; then, with
+    llr_clip > 0, every ratio moves down by the excess of the largest over llr_clip and is clipped
+    to [-llr_clip, llr_clip].
     Inactive slots and the live slot z stay at 0. Non-finite ratios count as no evidence (NaN) or as
     the largest finite float (+-inf).
     """
     k_max = active.shape[-1]
     ratio = jnp.nan_to_num(jnp.append(loglik_known, loglik_new) - loglik_known[z], nan=0.0)
     ratio = ratio - jnp.where(jnp.arange(k_max + 1) == k_max, params.new_cost, params.recall_cost)
-    clip = params.llr_clip
-    ratio = jnp.where(clip > 0, jnp.clip(ratio, -clip, clip), ratio)
     counts = jnp.append(active, True) & (jnp.arange(k_max + 1) != z)
+    clip = params.llr_clip
+    excess = jnp.maximum(0.0, jnp.max(jnp.where(counts, ratio, -jnp.inf)) - clip)
+    ratio = jnp.where(clip > 0, jnp.clip(ratio - excess, -clip, clip), ratio)
     updated = jnp.where(counts, jnp.maximum(0.0, W + ratio), 0.0)
     return jnp.where(gate_open, updated, W)
 

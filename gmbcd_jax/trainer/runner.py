@@ -7,6 +7,7 @@ continues; it gives the same results as an uninterrupted run.
 """
 from __future__ import annotations
 
+import collections
 import csv
 import dataclasses
 import json
@@ -118,15 +119,23 @@ class BatchRun:
             lambda s, p: self.trainer.run_chunk(s, p, n_episodes), BATCH_AXIS), donate_argnums=0)
 
 
-_JIT_CACHE: dict = {}
+# Compiled programs of the JIT_CONFIGS most recently used configs stay alive, the older ones are
+# released: XLA's CPU backend maps memory per compiled kernel, and a process that kept every
+# trainer it compiled met Linux's default limit of 65530 memory mappings (vm.max_map_count) after
+# about a dozen tiny-preset trainers, where the next mapping aborts the process.
+JIT_CONFIGS = 3
+_JIT_CACHE: collections.OrderedDict = collections.OrderedDict()  # config -> {what: jitted}
 
 
 def _jitted(cfg: Config, what, build, **jit_kwargs):
     """One jitted function per (config, what), shared by every BatchRun of that config."""
-    key = (cfg, what)
-    if key not in _JIT_CACHE:
-        _JIT_CACHE[key] = jax.jit(build(), **jit_kwargs)
-    return _JIT_CACHE[key]
+    fns = _JIT_CACHE.setdefault(cfg, {})
+    _JIT_CACHE.move_to_end(cfg)
+    while len(_JIT_CACHE) > JIT_CONFIGS:
+        _JIT_CACHE.popitem(last=False)
+    if what not in fns:
+        fns[what] = jax.jit(build(), **jit_kwargs)
+    return fns[what]
 
 
 def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[int], out_dir: str, *,
