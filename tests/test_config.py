@@ -91,4 +91,3 @@ def test_presets_resolve_for_every_algorithm():
     assert (s.new_context_steps, s.train_on_recall) == (5000, False)
     assert (mbcd.schedule.new_context_steps, mbcd.schedule.train_on_recall) == (0, True)
     assert (thesis.sac.alpha_loss, thesis.env.ctrl_cost_on) == ("log_alpha", "applied")
-
