@@ -67,12 +67,17 @@ def _switches(out, seed):
     return [e for e in _rows(out / "events.csv") if e["seed"] == str(seed) and e["full"] == "0"]
 
 
+def _moves(out, seed):
+    """(step, target slot, was_new) of each switch of one seed."""
+    return [(int(e["step"]), int(e["target"]), int(e["was_new"])) for e in _switches(out, seed)]
+
+
 def test_game_mbcd_detects_the_reward_change_by_a_new_context(recur_run):
     """On every seed, no switch in the stationary stretch before the target-velocity jump, and the
     jump opens a new context within DELAY steps."""
     cfg, res, out = recur_run
     for seed in RECALL_SEEDS:
-        got = [(int(e["step"]), int(e["target"]), int(e["was_new"])) for e in _switches(out, seed)]
+        got = _moves(out, seed)
         assert got and JUMP <= got[0][0] < JUMP + DELAY and got[0][1:] == (1, 1), f"seed {seed}: {got}"
 
 
@@ -84,7 +89,7 @@ def test_game_mbcd_recalls_context_0_and_it_holds(recur_run):
     switch among the two contexts after the recall."""
     cfg, res, out = recur_run
     for seed in RECALL_SEEDS:
-        got = [(int(e["step"]), int(e["target"]), int(e["was_new"])) for e in _switches(out, seed)]
+        got = _moves(out, seed)
         assert len(got) == 2, f"seed {seed}: switches {got}"
         assert BACK <= got[1][0] < BACK + DELAY and got[1][1:] == (0, 0), f"seed {seed}: {got}"
     assert np.asarray(res.state.lib.n_contexts)[:len(RECALL_SEEDS)].tolist() == [2] * len(RECALL_SEEDS)
@@ -154,7 +159,7 @@ def test_metrics_are_finite_and_work_follows_the_schedule(recur_run):
     f = cfg.schedule.f_values[0]
     for r in range(len(RECALL_SEEDS)):
         fits = tot["fits"][r]
-        assert int(res.state.lib.n_switches[r]) >= 1 and fits == cfg.total_steps // f
+        assert int(res.state.lib.n_switches[r]) >= 2 and fits == cfg.total_steps // f
         events = jax.tree.map(lambda x: np.asarray(x)[r], res.state.events)
         ref = _reference_schedule(cfg, events, cfg.total_steps)
         per_fit = round(cfg.schedule.eta_values[0] * f)
