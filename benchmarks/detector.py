@@ -3,8 +3,9 @@
 `record` trains an algorithm (game_mbcd by default) at a preset on scenario families x seeds as one
 vmapped batch with perfect detection (`cusum.oracle`: each true context gets its own library slot,
 switched at the true change points) and `Config.trace_detection`, and saves every run's per-step
-detector evidence (`train.detection_trace`: every slot's per-block log-likelihoods under each
-calibration, the gate's inputs, the live slot, the true context id).
+detector evidence (`train.detection_trace`: every slot's per-block log-likelihoods and block gaps
+under each calibration, the gate's inputs, the live slot, the true context id) and its episodes'
+returns and evaluations.
 
 `replay` runs detector variants (values of `cusum.*`, traced) over that evidence with the trainer's
 own CUSUM functions, every run x variant as one vmapped scan. A variant starts on the run's first
@@ -18,6 +19,7 @@ detection moves data and models. Run the chosen default in the loop to confirm (
 
     python -m benchmarks.detector record --preset quick --seeds 8 --out runs/detector
     python -m benchmarks.detector replay --out runs/detector           # the table, detector.json
+    python -m benchmarks.detector record --preset tiny --families recall --seeds 16 --out runs/recall
 """
 from __future__ import annotations
 
@@ -33,17 +35,32 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gmbcd_jax.config import make_config, to_dict
+from gmbcd_jax.config import _merge, make_config, to_dict
 from gmbcd_jax.detection.cusum import (CALIBRATIONS, CusumConfig, Evidence, cusum_decide,
                                        cusum_gate, cusum_statistics, hypothesis_log_likelihoods)
 from gmbcd_jax.envs import schedules
 from gmbcd_jax.trainer.runner import BatchRun
+from gmbcd_jax.validation import ConfigError
 
 FAMILIES = ("stationary", "cycle", "random")
+# The recall test's family (tests/test_trainer.py; not in FAMILIES, recorded alone): v_target
+# 1.5 -> 3.0 -> 1.5 m/s, a reward change and a reward-only revisit, at the tiny preset with these
+# settings, 3700 steps whatever record's --steps.
+RECALL_CONTEXTS = [{"duration": 1700}, {"duration": 1000, "target_velocity": 3.0},
+                   {"duration": 1000, "target_velocity": 1.5}]
+RECALL_SETTINGS = {"total_steps": 3700, "chunk_episodes": 5,
+                   "model": {"hidden": [32, 32]}, "fit": {"max_epochs": 30},
+                   "m2ac": {"n_starts": 256},
+                   "sac": {"hidden": [64, 64], "batch_size": 64, "init_alpha": 0.1},
+                   "schedule": {"eta_values": [2.0]},
+                   "cusum": {"min_steps": 900, "k_max": 3, "h": 100.0, "disagreement_gate": 4.0,
+                             "density_floor": 0.0, "llr_clip": 10.0, "new_cost": 3.0,
+                             "shared_block": 2.0}}
 PAD = 11            # contexts per scenario (the random family's 6 stationary + 5 placeholders)
 RANDOM = dict(n_stationary=6, min_duration=7000, max_duration=13000, p_drift=0.0)
 DELAY_OK = 200      # the target: every change found within this many steps
-TRACE_FIELDS = ("loglik", "logvar", "var", "disagreement", "steps", "active", "z", "truth")
+EPISODE_FIELDS = ("ret", "eval_return", "eval_velocity")  # per episode: the runs' learning curves
+TRACE_FIELDS = ("loglik", "logvar", "var", "gap", "disagreement", "steps", "active", "z", "truth")
 
 
 def scenario(family: str, seed: int, steps: int) -> schedules.Scenario:
@@ -51,6 +68,8 @@ def scenario(family: str, seed: int, steps: int) -> schedules.Scenario:
     revisits per seed, contexts of 7-13K steps from the healthy, leg, 3 m/s and wind pool)."""
     if family == "random":  # 2 * n_stationary - 1 = PAD contexts (no drift: zero-length placeholders)
         return schedules.random_scenario(jax.random.key(10_000 + seed), **RANDOM)
+    if family == "recall":
+        return schedules.from_contexts(RECALL_CONTEXTS)
     return schedules.builtin(family, steps, pad_to=PAD)
 
 
@@ -58,6 +77,10 @@ def record(algorithm: str, preset: str, families, seeds, steps: int, out: str, o
            log=print) -> None:
     """Trains families x seeds with the oracle and saves each run's trace to out/<family>_<seed>.npz."""
     over = dict(overrides or {})
+    if "recall" in families:
+        if list(families) != ["recall"]:
+            raise ConfigError("families", list(families), "'recall' is recorded alone (its own length)")
+        over, steps = _merge(RECALL_SETTINGS, over), sum(c["duration"] for c in RECALL_CONTEXTS)
     cusum = {**over.get("cusum", {}), "oracle": True}
     cfg = make_config(algorithm, preset, {**over, "total_steps": steps, "trace_detection": True,
                                           "cusum": cusum})
@@ -67,13 +90,16 @@ def record(algorithm: str, preset: str, families, seeds, steps: int, out: str, o
     state, parts, t0 = batch.init(), [], time.perf_counter()
     for done in range(cfg.chunk_episodes, cfg.n_episodes + 1, cfg.chunk_episodes):
         state, m = chunk(state, batch.params)
-        parts.append({k: np.asarray(v).reshape((len(batch.seeds), -1) + v.shape[3:])
-                      for k, v in jax.device_get(m.trace).items()})
+        m = jax.device_get(m)
+        parts.append({**{k: np.asarray(v).reshape((len(batch.seeds), -1) + v.shape[3:])
+                         for k, v in m.trace.items()},
+                      **{k: np.asarray(getattr(m, k)) for k in EPISODE_FIELDS}})
         log(f"[detector] {done * cfg.episode_length} steps, {time.perf_counter() - t0:.0f} s")
     os.makedirs(out, exist_ok=True)
     for r, (family, seed) in enumerate(runs):
         np.savez_compressed(os.path.join(out, f"{family}_{seed}.npz"),
-                            **{k: np.concatenate([p[k][r] for p in parts]) for k in TRACE_FIELDS})
+                            **{k: np.concatenate([p[k][r] for p in parts])
+                               for k in TRACE_FIELDS + EPISODE_FIELDS})
     meta = {"algorithm": algorithm, "preset": preset, "steps": steps, "runs": runs,
             "config": to_dict(cfg), "device": jax.devices()[0].device_kind,
             "wall_s": round(time.perf_counter() - t0, 1)}
@@ -97,7 +123,7 @@ def _replay_one(trace: dict, params, obs_dim: int):
         mode = params.calibration
         ev = Evidence(loglik=x["loglik"][:, mode], logvar=x["logvar"][:, mode], var=x["var"][:, mode],
                       obs_dim=obs_dim)
-        known, new = hypothesis_log_likelihoods(ev, z, params)
+        known, new = hypothesis_log_likelihoods(ev, x["gap"][:, mode], z, params)
         gate = cusum_gate(x["steps"][z], x["disagreement"][z], params)
         W = cusum_statistics(W, known, new, x["active"], z, gate, params)
         W, alarm, target = cusum_decide(W, z, params.h)
@@ -159,7 +185,7 @@ def meets_target(row: dict) -> bool:
 
 
 GRID = {"new_shift": ("joint", "per_block"), "calibration": CALIBRATIONS, "new_cost": (0.0, 2.0, 5.0),
-        "recall_cost": (0.0, 2.0, 5.0), "llr_clip": (0.0, 10.0)}
+        "recall_cost": (0.0, 2.0, 5.0), "llr_clip": (0.0, 10.0), "shared_block": (0.0, 1.0, 2.0)}
 
 
 def replay(out: str, grid: dict | None = None, log=print) -> dict:

@@ -36,8 +36,9 @@ class ScheduleConfig:
     Every F steps: the model player's best response, M2AC rollouts (once the context's schedule
     counter reaches `rollout_start`; SAC trains on real data before) and eta * F SAC steps. No
     rollout-model fit, rollout or SAC step happens before the live context holds `learning_starts`
-    real samples. The run acts uniformly at random for its first `random_steps` env steps (public
-    code: a new context acts with the copied policy at once).
+    real samples. The run acts uniformly at random for its first `random_steps` env steps, and
+    no SAC step comes before their end (Stable-Baselines3's learning_starts; public code: 256 and
+    256; a new context acts with the copied policy at once).
     F = f_values[i] while the live context's schedule counter is below f_bounds[i] (the last value
     after); likewise eta and the horizon ramp. The counter is the context's real samples plus
     its start: 0 for the first context, `new_context_steps` for a context a detection creates

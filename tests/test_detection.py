@@ -143,7 +143,7 @@ def test_config_validation():
     for field, value in [("h", 0.0), ("delta", -1.0), ("new_mode", "sigma"), ("min_steps", 1.5),
                          ("disagreement_gate", 0.0), ("density_floor", -1e-8), ("n_drop", -1),
                          ("full_library", "lru"), ("k_max", 1), ("new_shift", "reward"),
-                         ("calibration", "on"), ("new_cost", -1.0), ("recall_cost", -2.0), ("llr_clip", -0.5),
+                         ("calibration", "on"), ("new_cost", -1.0), ("recall_cost", -2.0), ("llr_clip", -0.5), ("shared_block", -0.1),
                          ("oracle", 1)]:
         with pytest.raises(ConfigError) as err:
             CusumConfig(**{field: value}).validate("cusum.")
@@ -172,39 +172,54 @@ def _np_new(y, mu, var, delta=2.0, new_mode="std", new_shift="per_block"):
     return np.logaddexp.reduce([np.where(m, shifted, live).sum() for m in masks]) - np.log(len(masks))
 
 
-@pytest.mark.parametrize("new_mode,new_shift,calibration", [
-    ("std", "joint", "off"), ("var", "joint", "off"), ("std", "per_block", "off"), ("var", "per_block", "off"),
-    ("std", "per_block", "inflate"), ("var", "joint", "full")])
-def test_context_log_likelihoods_match_numpy(new_mode, new_shift, calibration):
+@pytest.mark.parametrize("new_mode,new_shift,calibration,shared", [
+    ("std", "joint", "off", False), ("var", "joint", "off", False), ("std", "per_block", "off", False),
+    ("var", "per_block", "off", False), ("std", "per_block", "inflate", False), ("var", "joint", "full", False),
+    ("std", "per_block", "inflate", True)])
+def test_context_log_likelihoods_match_numpy(new_mode, new_shift, calibration, shared):
     """The public MBCD code's statistic: combined Gaussian with 1e-6 added to its variance, the
     "new" Gaussian centred delta * scale from Y (on every output, or per block mixed with the live
     model's), both as log(p + 1e-8); the gate's disagreement is the norm of the member means'
     standard deviations. With calibration, each context's variance is first scaled by its
-    ensemble's holdout calibration (only where above 1 for "inflate")."""
+    ensemble's holdout calibration (only where above 1 for "inflate"). With shared_block, a known
+    context's block whose mean (mu_k - mu_z)^2 / (var_k + var_z) is below it takes the live
+    context's log-density (the threshold: the median gap, so that both cases arise)."""
     k_max, z, delta = 3, 1, 2.0
     rng = np.random.default_rng(3)
     calib = rng.uniform(0.3, 4.0, (k_max, D))
     ens = [random_ensemble(10 + k).replace(calibration=jnp.asarray(calib[k], jnp.float32)) for k in range(k_max)]
     stacked = jax.tree.map(lambda *x: jnp.stack(x), *ens)
     tr = stream_from(constant_ensemble(0, 0.3), 4, 6)
-    params = CusumConfig(delta=delta, new_mode=new_mode, new_shift=new_shift, calibration=calibration).params()
     scale = {"off": np.ones_like(calib), "inflate": np.maximum(calib, 1.0), "full": calib}[calibration]
-    lk, ln, dis = jax.jit(jax.vmap(
-        lambda o, a, r, n: context_log_likelihoods(TINY, stacked, o, a, r, n, z, params)))(
-        tr.obs, tr.action, tr.reward, tr.next_obs)
-
+    ref_known, ref_new, ref_dis, gaps = np.zeros((6, k_max)), np.zeros(6), np.zeros(6), []
     for i in range(6):
         obs, act, rew, nxt = (np.asarray(v[i], np.float64) for v in
                               (tr.obs, tr.action, tr.reward, tr.next_obs))
         y = np.concatenate([nxt - obs, [rew]])
-        for k in range(k_max):
-            mu, var, means = np_combined(ens[k], obs, act)
-            var = (var + 1e-6) * scale[k]
-            np.testing.assert_allclose(lk[i, k], _np_floored(_np_logn(y, mu, var)), rtol=1e-4, atol=1e-4)
-            if k == z:
-                ref_new = _np_floored(_np_new(y, mu, var, delta, new_mode, new_shift))
-                np.testing.assert_allclose(ln[i], ref_new, rtol=1e-4, atol=1e-4)
-                np.testing.assert_allclose(dis[i], np.linalg.norm(means.std(0)), rtol=1e-4, atol=1e-7)
+        gauss = [np_combined(ens[k], obs, act) for k in range(k_max)]
+        mus = [g[0] for g in gauss]
+        vars_ = [(g[1] + 1e-6) * scale[k] for k, g in enumerate(gauss)]
+        blocks = [np.arange(D) < D - 1, np.arange(D) == D - 1]
+        ll = np.array([[_np_logn(y[b], mus[k][b], vars_[k][b]) for b in blocks] for k in range(k_max)])
+        gap = np.array([[np.mean((mus[k][b] - mus[z][b]) ** 2 / (vars_[k][b] + vars_[z][b])) for b in blocks]
+                        for k in range(k_max)])
+        gaps.append((gap, ll))  # the known ones follow once the threshold is known
+        ref_new[i] = _np_floored(_np_new(y, mus[z], vars_[z], delta, new_mode, new_shift))
+        ref_dis[i] = np.linalg.norm(gauss[z][2].std(0))
+    others = np.array([g[np.arange(k_max) != z] for g, _ in gaps])
+    threshold = float(np.median(others)) if shared else 0.0
+    for i, (gap, ll) in enumerate(gaps):
+        ref_known[i] = _np_floored(np.where(gap < threshold, ll[z], ll).sum(-1))
+    if shared:  # the situation under test: some blocks of other slots shared, some not
+        assert 0 < (others < threshold).sum() < others.size
+    params = CusumConfig(delta=delta, new_mode=new_mode, new_shift=new_shift, calibration=calibration,
+                         shared_block=threshold).params()
+    lk, ln, dis = jax.jit(jax.vmap(
+        lambda o, a, r, n: context_log_likelihoods(TINY, stacked, o, a, r, n, z, params)))(
+        tr.obs, tr.action, tr.reward, tr.next_obs)
+    np.testing.assert_allclose(lk, ref_known, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(ln, ref_new, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(dis, ref_dis, rtol=1e-4, atol=1e-7)
 
 
 # ---------------------------------------------------------------- cusum_update on controlled streams

@@ -7,36 +7,32 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from benchmarks.detector import RECALL_CONTEXTS as RECUR, RECALL_SETTINGS as DETECT
 from gmbcd_jax.config import make_config
 from gmbcd_jax.envs import schedules
 from gmbcd_jax.trainer import runner
 from gmbcd_jax.trainer.train import schedule_value
 
 EP = 100  # tiny preset episode length
+# The recall scenario and detector settings of benchmarks/detector.py (its "recall" family):
 # v_target jumps 1.5 -> 3.0 (the thesis's abrupt_vel jump, a reward change only), then comes back;
 # the first 1000 steps after min_steps are a stationary stretch as long as the changed one.
-# These 32 x 32 models are too uncertain for the public code's gate and floor: their members'
+# These 2 x 32 x 32 models are too uncertain for the public code's gate and floor: their members'
 # spread is above 0.5 once the change moves the states, and their variance puts the "new"
-# Gaussian's density below 1e-8, so neither is used here; without the floor single steps meet
-# log-ratios in the hundreds, which llr_clip = 10 bounds (no switch in fewer than h / 10 = 10
-# steps), and "new" pays new_cost = 3 nats a step. RECALL_SEEDS run with the per-block "new"
-# hypothesis, JOINT_SEEDS in the same batch with the public code's joint one, which does not see
-# this reward change within DELAY steps. Measured by replaying the detector over 16 seeds of this
-# run with perfect detection (benchmarks/detector.py's replay; docs/RESULTS.md, "Detection"): the
-# jump opened a new context after 10-17 steps on every seed; the return recalled context 0 within
-# DELAY steps with no other switch on 14 of 16 (seed 9 recalled context 0 as soon as context 1's
-# gate opened, seed 8 opened a third context at the return).
-RECUR = [{"duration": 1700}, {"duration": 1000, "target_velocity": 3.0},
-         {"duration": 1000, "target_velocity": 1.5}]
+# Gaussian's density below 1e-8. Here W moves while the spread is below 4 (above it on the worst
+# steps of a young context's model; at most 4-7 in context 0's stationary stretch), without the
+# floor single steps meet log-ratios in the hundreds, which llr_clip = 10 bounds (no switch in
+# fewer than h / 10 = 10 steps), and "new" pays new_cost = 3 nats a step. Contexts 0 and 1 differ
+# in the reward only: shared_block = 2 scores a known context's block by the live model where the
+# two predict alike, so the older context's better-fitted dynamics do not win a young context's
+# data. RECALL_SEEDS run with the per-block "new" hypothesis, JOINT_SEEDS in the same batch with the
+# public code's joint one, which does not see this reward change within DELAY steps. Measured by
+# replaying the detector over 16 seeds of this run with perfect detection (docs/RESULTS.md,
+# "Detection"): the jump opened a new context after 10-17 steps and the return recalled context 0
+# within 10 steps with no other switch on 16 of 16 seeds for every shared_block in [1, 3], gate in
+# [3, 5] and h of 60 or 100 (15 of 16 without shared_block at this gate).
 JUMP, BACK, DELAY = 1700, 2700, 20  # change points and the detection delay allowed
 RECALL_SEEDS, JOINT_SEEDS = (0, 1, 2, 3), (0, 1)
-DETECT = {"total_steps": 3700, "chunk_episodes": 5,
-          "model": {"hidden": [32, 32]}, "fit": {"max_epochs": 30},
-          "m2ac": {"n_starts": 256},
-          "sac": {"hidden": [64, 64], "batch_size": 64, "init_alpha": 0.1},
-          "schedule": {"eta_values": [2.0]},
-          "cusum": {"min_steps": 900, "k_max": 3, "h": 100.0, "disagreement_gate": 1e6,
-                    "density_floor": 0.0, "llr_clip": 10.0, "new_cost": 3.0}}
 
 
 def _rows(path):
@@ -81,9 +77,6 @@ def test_game_mbcd_detects_the_reward_change_by_a_new_context(recur_run):
         assert got and JUMP <= got[0][0] < JUMP + DELAY and got[0][1:] == (1, 1), f"seed {seed}: {got}"
 
 
-@pytest.mark.xfail(strict=False, reason="issue 32: a reward-only revisit is recalled cleanly on 14 of "
-                   "16 seeds at this size (a false recall once context 1's gate opens, or a third "
-                   "context at the return); every seed is the target")
 def test_game_mbcd_recalls_context_0_and_it_holds(recur_run):
     """On every seed, the jump back recalls context 0 within DELAY steps and it holds: no other
     switch among the two contexts after the recall."""
@@ -106,21 +99,23 @@ def test_joint_new_hypothesis_misses_the_reward_change(recur_run):
 
 def test_warm_up_horizon_ramp_and_sim_rows_follow_the_schedule(recur_run):
     """In the recur run's compiled chunk (every setting here is traced), two runs of seed 0 that
-    differ only in learning_starts: uniform random actions for the first random_steps steps in
-    both, no SAC step before learning_starts, and the M2AC horizon and D_sim rows at each training
+    differ only in learning_starts and random_steps: uniform random actions for the first 100
+    steps in both, no SAC step before learning_starts nor during the random steps (run 1: the
+    first training step, at 100, has none), and the M2AC horizon and D_sim rows at each training
     step as the public code's ramp puts them (numpy replay)."""
     cfg = recur_run[0]
     s = cfg.schedule
     batch = runner.BatchRun(cfg, schedules.from_contexts(RECUR), [0, 0])
-    starts = (300, 0)
-    params = batch.place(batch.params.replace(learning_starts=jnp.asarray(starts, jnp.int32)))
+    starts, randoms = (300, 0), (100, 150)
+    params = batch.place(batch.params.replace(learning_starts=jnp.asarray(starts, jnp.int32),
+                                              random_steps=jnp.asarray(randoms, jnp.int32)))
     state, m = batch.chunk(cfg.chunk_episodes)(batch.init(), params)
     f, eta, n_ep = s.f_values[0], s.eta_values[0], cfg.chunk_episodes
     train_steps = np.arange(f, n_ep * EP + 1, f)                     # global clock, no switch yet
-    assert int(np.asarray(state.lib.n_switches).max()) == 0
+    assert int(np.asarray(state.lib.n_switches).max()) == 0 and s.random_steps == min(randoms)
     for r, start in enumerate(starts):
-        want = [round(eta * f) * sum(1 for t in train_steps if e * EP < t <= (e + 1) * EP and t >= start)
-                for e in range(n_ep)]
+        want = [round(eta * f) * sum(1 for t in train_steps if e * EP < t <= (e + 1) * EP
+                                     and t >= max(start, randoms[r])) for e in range(n_ep)]
         assert np.asarray(m.n_sac_updates[r]).tolist() == want
     # horizon: floor(1 + (n - a) / (b - a) * (H - 1)) clipped to [1, H], from rollout_start on,
     # once the context holds learning_starts samples
@@ -227,7 +222,7 @@ def _reference_schedule(cfg, events, total: int) -> dict:
                 out["rollouts"][t], out["horizon"][t] = 1, ramp(c)
         period = s.sac_every if s.sac_every else f
         sac_due = (t + 1) % s.sac_every == 0 if s.sac_every else due
-        if sac_due and warm:
+        if sac_due and warm and t + 1 >= s.random_steps:  # none during the random warm-up
             out["sac"][t] = round(float(np.float32(value(s.eta_bounds, s.eta_values, c)) * np.float32(period)))
     return out
 

@@ -10,7 +10,7 @@ reward), which is also what the detector benchmark records and replays (benchmar
 
 Split between static and traced settings: `CusumConfig` (frozen, validated) holds everything;
 `CusumConfig.params()` turns it into `CusumParams`, whose values (h, delta, gates, floor, n_drop,
-new_shift, calibration, new_cost, recall_cost, llr_clip) are traced leaves, so sweeping them (or vmapping over
+new_shift, calibration, new_cost, recall_cost, llr_clip, shared_block) are traced leaves, so sweeping them (or vmapping over
 them) reuses one compilation, while new_mode, full_library, oracle and the library shape
 (k_max, dataset_capacity) are static.
 """
@@ -46,6 +46,7 @@ class CusumParams:
     new_cost: jax.Array           # nats charged to the "new" hypothesis every step
     recall_cost: jax.Array        # nats charged to every known hypothesis every step
     llr_clip: jax.Array           # each step's best log-ratio at most llr_clip, order kept; 0 = none
+    shared_block: jax.Array       # a block a known slot predicts like the live one is scored by the live one
     new_mode: str = struct.field(pytree_node=False, default="std")
     full_library: str = struct.field(pytree_node=False, default="stay")
 
@@ -78,6 +79,12 @@ class CusumConfig:
       [-llr_clip, llr_clip]. No fewer than h / llr_clip steps can cross h, and the clip keeps the
       hypotheses' order (a plain clip makes every saturated one equal, and the target of a switch
       a matter of float rounding).
+    shared_block: a known context's hypothesis takes the live model's likelihood on every output
+      block (dynamics s' - s, reward r) that the two predict alike: where the mean over the block's
+      outputs of (mu_k - mu_z)^2 / (var_k + var_z) is below shared_block (0: never). Contexts that
+      differ in the reward only share their dynamics, and there the better-fitted of two models
+      that predict the same would otherwise win by a few nats a step: the block that cannot tell
+      the contexts apart then carries no evidence between them.
     disagreement_gate: W moves only while the L2 norm over output dims of the live CUSUM
       ensemble's member-mean standard deviations is below it (public code's max_std).
     density_floor: added to every likelihood before the log (public code: 1e-8), which bounds
@@ -97,6 +104,7 @@ class CusumConfig:
     new_cost: float = 0.0
     recall_cost: float = 0.0
     llr_clip: float = 0.0
+    shared_block: float = 0.0
     min_steps: int = 5000
     disagreement_gate: float = 0.5
     density_floor: float = 1e-8
@@ -115,6 +123,7 @@ class CusumConfig:
         check_number(f"{where}new_cost", self.new_cost, lo=0)
         check_number(f"{where}recall_cost", self.recall_cost, lo=0)
         check_number(f"{where}llr_clip", self.llr_clip, lo=0)
+        check_number(f"{where}shared_block", self.shared_block, lo=0)
         check_number(f"{where}min_steps", self.min_steps, lo=0, integer=True)
         check_number(f"{where}disagreement_gate", self.disagreement_gate, lo=0, lo_open=True)
         check_number(f"{where}density_floor", self.density_floor, lo=0)
@@ -136,6 +145,7 @@ class CusumConfig:
                            new_cost=jnp.float32(self.new_cost),
                            recall_cost=jnp.float32(self.recall_cost),
                            llr_clip=jnp.float32(self.llr_clip),
+                           shared_block=jnp.float32(self.shared_block),
                            new_mode=self.new_mode, full_library=self.full_library)
 
 
@@ -164,6 +174,14 @@ def evidence(y, mu, var) -> Evidence:
     per_dim = gaussian_log_prob(y[..., None], mu[..., None], var[..., None])
     return Evidence(loglik=block_sums(per_dim), logvar=block_sums(jnp.log(var)), var=block_sums(var),
                     obs_dim=y.shape[-1] - 1)
+
+
+def block_gaps(mu, var) -> jax.Array:
+    """[K, D] means and variances -> [K, K, 2]: between every two slots j, k, the mean over each
+    block's outputs of (mu_j - mu_k)^2 / (var_j + var_k)."""
+    d = mu.shape[-1]
+    per_dim = (mu[:, None] - mu[None]) ** 2 / (var[:, None] + var[None])
+    return block_sums(per_dim) / jnp.array([d - 1.0, 1.0])
 
 
 def calibrated_var(var, calibration, mode) -> jax.Array:
@@ -207,13 +225,15 @@ def ensemble_disagreement(member_means) -> jax.Array:
     return jnp.linalg.norm(jnp.std(member_means, axis=0), axis=-1)
 
 
-def hypothesis_log_likelihoods(ev: Evidence, z, params: CusumParams):
-    """(loglik_known [K_max], loglik_new), floored, from every slot's evidence [K_max, 2] and the
-    live slot z, which the "new" hypothesis shifts."""
+def hypothesis_log_likelihoods(ev: Evidence, gap, z, params: CusumParams):
+    """(loglik_known [K_max], loglik_new), floored, from every slot's evidence [K_max, 2], the
+    slots' block gaps [K_max, K_max, 2] (block_gaps) and the live slot z, which the "new"
+    hypothesis shifts; a block slot k shares with z (gap below shared_block) counts z's likelihood."""
     live = jax.tree.map(lambda x: x[z], ev)
     new = new_log_likelihood(live.loglik, new_hypothesis_blocks(live, params.delta, params.new_mode),
                              params.per_block)
-    return floored(ev.loglik.sum(-1), params.density_floor), floored(new, params.density_floor)
+    known = jnp.where(gap[:, z] < params.shared_block, live.loglik, ev.loglik).sum(-1)
+    return floored(known, params.density_floor), floored(new, params.density_floor)
 
 
 def context_log_likelihoods(ens_cfg: EnsembleConfig, cusum_models: EnsembleState, obs, act, reward,
@@ -221,13 +241,13 @@ def context_log_likelihoods(ens_cfg: EnsembleConfig, cusum_models: EnsembleState
     """Log-likelihoods of Y given X under every library slot's CUSUM ensemble.
 
     cusum_models has a leading K_max axis. Returns (loglik_known [K_max], loglik_new, disagreement):
-    the combined-Gaussian log-likelihood per slot (variance calibrated per params.calibration),
-    the "new" hypothesis built from live slot z (both floored), and the live ensemble's
+    the combined-Gaussian log-likelihood per slot (variance calibrated per params.calibration;
+    blocks it shares with the live slot scored by the live slot), the "new" hypothesis built from live slot z (both floored), and the live ensemble's
     disagreement at X.
     """
     y, mu, var, disagreement = context_gaussians(ens_cfg, cusum_models, obs, act, reward, next_obs)
     var = calibrated_var(var, cusum_models.calibration, params.calibration)
-    known, new = hypothesis_log_likelihoods(evidence(y, mu, var), z, params)
+    known, new = hypothesis_log_likelihoods(evidence(y, mu, var), block_gaps(mu, var), z, params)
     return known, new, disagreement[z]
 
 

@@ -26,8 +26,8 @@ from gmbcd_jax.agents.sac import sac_init, sac_train, select_action
 from gmbcd_jax.buffers import (RingBuffer, Transition, buffer_add_batch, buffer_clear, buffer_init,
                                buffer_sample, buffer_sample_mixed, transition_zeros)
 from gmbcd_jax.config import Config
-from gmbcd_jax.detection.cusum import (CALIBRATIONS, CusumParams, calibrated_var, context_gaussians,
-                                       evidence)
+from gmbcd_jax.detection.cusum import (CALIBRATIONS, CusumParams, block_gaps, calibrated_var,
+                                       context_gaussians, evidence)
 from gmbcd_jax.detection.library import (Library, detect_step, library_init, live_slot, oracle_switch,
                                          record_transition, set_live_fields, slot_init)
 from gmbcd_jax.envs.halfcheetah import EnvState, NonStationaryHalfCheetah
@@ -168,14 +168,16 @@ def _select(pred, new, old):
 
 def detection_trace(ens_cfg, lib: Library, tr: Transition, truth) -> dict:
     """What the detector sees at one transition, before it decides (benchmarks/detector.py replays
-    it): every slot's Evidence under each of CALIBRATIONS ([K_max, modes, 2 blocks] per field),
-    each slot's ensemble disagreement, real samples and activity, the live slot and the true id."""
+    it): every slot's Evidence under each of CALIBRATIONS ([K_max, modes, 2 blocks] per field)
+    and its block gaps to every slot ([K_max, modes, K_max, 2]), each slot's ensemble disagreement, real samples and activity, the live slot and the true id."""
     y, mu, var, disagreement = context_gaussians(ens_cfg, lib.slots.cusum_model, tr.obs, tr.action,
                                                  tr.reward, tr.next_obs)
     calib = lib.slots.cusum_model.calibration
-    ev = [evidence(y, mu, calibrated_var(var, calib, m)) for m in range(len(CALIBRATIONS))]
+    cal = [calibrated_var(var, calib, m) for m in range(len(CALIBRATIONS))]
+    ev = [evidence(y, mu, v) for v in cal]
     stacked = {f: jnp.stack([getattr(e, f) for e in ev], axis=1) for f in ("loglik", "logvar", "var")}
-    return dict(stacked, disagreement=disagreement, steps=lib.slots.steps, active=lib.active, z=lib.z,
+    gap = jnp.stack([block_gaps(mu, v) for v in cal], axis=1)
+    return dict(stacked, gap=gap, disagreement=disagreement, steps=lib.slots.steps, active=lib.active, z=lib.z,
                 truth=jnp.asarray(truth, jnp.int32))
 
 
@@ -283,13 +285,15 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
         return rs.replace(lib=lib, sim=sim, acc=acc, totals=totals)
 
     def policy_period(rs: RunState, p: TrainParams, due: jax.Array, period: jax.Array) -> RunState:
-        """eta * period SAC steps, once the live context holds learning_starts samples: on D_sim
-        (plus real_ratio of real data) once rollouts run, on real data before."""
+        """eta * period SAC steps, once the live context holds learning_starts samples and the run's
+        random_steps are over: on D_sim (plus real_ratio of real data) once rollouts run, on real
+        data before."""
         lib, acc = rs.lib, rs.acc
         slot = live_slot(lib)
         n = schedule_counter(lib)
         eta = schedule_value(p.eta_bounds, p.eta_values, n)
-        n_updates = jnp.where(due & (slot.steps >= p.learning_starts), jnp.round(eta * period).astype(jnp.int32), 0)
+        warm = (slot.steps >= p.learning_starts) & (rs.t >= p.random_steps)
+        n_updates = jnp.where(due & warm, jnp.round(eta * period).astype(jnp.int32), 0)
         use_sim = (n >= p.rollout_start) & (rs.sim.count > 0) if cfg.uses_models else jnp.bool_(False)
         real_share = jnp.where(use_sim, p.real_ratio, 1.0)
 
