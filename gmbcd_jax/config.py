@@ -205,17 +205,25 @@ UNUSED_SECTIONS = {"game_mbcd": (), "mbcd": (), "pal": ("cusum",), "sac": ("mode
 
 PRESET_DEFAULTS: dict[str, dict] = {
     "thesis": {},
-    # CPU-sized: the full schedule of a thesis study, 3 algorithms x 2 seeds, in minutes.
-    "quick": {"model": {"n_members": 3, "hidden": [64, 64]},
-              "fit": {"batch_size": 256, "max_epochs": 20, "max_holdout": 1000, "max_epoch_rows": 4096},
-              "m2ac": {"n_starts": 2000, "horizon": 5},
-              "sac": {"hidden": [64, 64], "batch_size": 128},
-              "schedule": {"d_sub_size": 2048, "sim_capacity": 20000},
+    # CPU-sized: the full schedule of a thesis study, 3 algorithms x 2 seeds, in minutes. The
+    # thesis's SAC (its updates are most of a run's CPU time), SB3's 5000 random steps before the
+    # first SAC step, small models fit to convergence (cheap), MuJoCo's C physics. SAC trains on
+    # real data (QUICK_REAL_RATIO): these models' rollouts, still made, did not teach the policy
+    # (docs/RESULTS.md, "The quick preset on the CPU").
+    "quick": {"env": {"physics": "mujoco_c"},
+              "model": {"n_members": 3, "hidden": [64, 64]},
+              "fit": {"batch_size": 256, "max_epochs": 50, "max_holdout": 1000, "max_epoch_rows": 4096},
+              "m2ac": {"n_starts": 20000, "horizon": 1},
+              "sac": {"hidden": [256, 256], "batch_size": 256},
+              "schedule": {"d_sub_size": 2048, "sim_capacity": 100000, "random_steps": 5000},
               # Its small models spread more (median 0.62) and are less sure than the public
-              # code's, whose gate (0.5) and floor (1e-8) then detect nothing; these detected
-              # abrupt_leg's change in 2-4 steps with no alarm before it (docs/RESULTS.md).
+              # code's, whose gate (0.5) and floor (1e-8) then detect nothing. The order-keeping
+              # clip with a reference value on "new" raised no false alarm in the first 30K steps
+              # of stationary (3 seeds, replayed; without them 10 per 60K); shared_block as in the
+              # recall test (docs/RESULTS.md, "Detection").
               "cusum": {"dataset_capacity": 60000, "k_max": 4, "disagreement_gate": 1.0,
-                        "density_floor": 1e-30}},
+                        "density_floor": 1e-30, "llr_clip": 10.0, "new_cost": 3.0,
+                        "shared_block": 2.0}},
     # Test-sized: seconds per few thousand steps. MuJoCo's C engine steps the physics: the same
     # model, compiled in a third of MJX's time on a CPU (tests that check MJX set env.physics).
     "tiny": {"env": {"episode_length": 100, "physics": "mujoco_c"},
@@ -248,10 +256,9 @@ def make_config(algorithm: str = "game_mbcd", preset: str = "thesis",
     return from_dict(Config, merged).validate()
 
 
-# quick preset, model-based algorithms: train every QUICK_F_SCALE x F steps (a quarter of the
-# fits, the CPU's main cost) with 1/10 of the SAC steps per env step; with fit.max_epoch_rows
-# (above), drift_leg on a 2-core CPU, 3 algorithms x 2 seeds, took 28.6 minutes (docs/RESULTS.md).
-QUICK_F_SCALE, QUICK_ETA_SCALE = 4, 0.1
+# quick preset, model-based algorithms: train every QUICK_F_SCALE x F steps with 1/10 of the SAC
+# steps per env step (SAC updates are most of a run's CPU time), SAC batches of real data only.
+QUICK_F_SCALE, QUICK_ETA_SCALE, QUICK_REAL_RATIO = 4, 0.1, 1.0
 
 
 def _adapt_algorithm(algorithm: str, preset: str) -> dict:
@@ -265,6 +272,7 @@ def _adapt_algorithm(algorithm: str, preset: str) -> dict:
         f, eta = (sched.get(k, getattr(ScheduleConfig, k)) for k in ("f_values", "eta_values"))
         sched["f_values"] = [v * QUICK_F_SCALE for v in f]
         sched["eta_values"] = [v * QUICK_ETA_SCALE for v in eta]
+        sched["real_ratio"] = QUICK_REAL_RATIO
     return d
 
 
