@@ -123,7 +123,7 @@ def _replay_one(trace: dict, params, obs_dim: int):
         mode = params.calibration
         ev = Evidence(loglik=x["loglik"][:, mode], logvar=x["logvar"][:, mode], var=x["var"][:, mode],
                       obs_dim=obs_dim)
-        known, new = hypothesis_log_likelihoods(ev, x["gap"][:, mode], z, params)
+        known, new = hypothesis_log_likelihoods(ev, x["gap"][z, mode], z, params)
         gate = cusum_gate(x["steps"][z], x["disagreement"][z], params)
         W = cusum_statistics(W, known, new, x["active"], z, gate, params)
         W, alarm, target = cusum_decide(W, z, params.h)

@@ -143,8 +143,8 @@ def test_config_validation():
     for field, value in [("h", 0.0), ("delta", -1.0), ("new_mode", "sigma"), ("min_steps", 1.5),
                          ("disagreement_gate", 0.0), ("density_floor", -1e-8), ("n_drop", -1),
                          ("full_library", "lru"), ("k_max", 1), ("new_shift", "reward"),
-                         ("calibration", "on"), ("new_cost", -1.0), ("recall_cost", -2.0), ("llr_clip", -0.5), ("shared_block", -0.1),
-                         ("oracle", 1)]:
+                         ("calibration", "on"), ("new_cost", -1.0), ("recall_cost", -2.0), ("llr_clip", -0.5),
+                         ("shared_block", -0.1), ("oracle", 1)]:
         with pytest.raises(ConfigError) as err:
             CusumConfig(**{field: value}).validate("cusum.")
         assert err.value.field == f"cusum.{field}"
@@ -174,8 +174,8 @@ def _np_new(y, mu, var, delta=2.0, new_mode="std", new_shift="per_block"):
 
 @pytest.mark.parametrize("new_mode,new_shift,calibration,shared", [
     ("std", "joint", "off", False), ("var", "joint", "off", False), ("std", "per_block", "off", False),
-    ("var", "per_block", "off", False), ("std", "per_block", "inflate", False), ("var", "joint", "full", False),
-    ("std", "per_block", "inflate", True)])
+    ("var", "per_block", "off", False), ("std", "per_block", "inflate", False),
+    ("var", "joint", "full", False), ("std", "per_block", "inflate", True)])
 def test_context_log_likelihoods_match_numpy(new_mode, new_shift, calibration, shared):
     """The public MBCD code's statistic: combined Gaussian with 1e-6 added to its variance, the
     "new" Gaussian centred delta * scale from Y (on every output, or per block mixed with the live

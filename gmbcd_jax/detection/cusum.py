@@ -10,9 +10,9 @@ reward), which is also what the detector benchmark records and replays (benchmar
 
 Split between static and traced settings: `CusumConfig` (frozen, validated) holds everything;
 `CusumConfig.params()` turns it into `CusumParams`, whose values (h, delta, gates, floor, n_drop,
-new_shift, calibration, new_cost, recall_cost, llr_clip, shared_block) are traced leaves, so sweeping them (or vmapping over
-them) reuses one compilation, while new_mode, full_library, oracle and the library shape
-(k_max, dataset_capacity) are static.
+new_shift, calibration, new_cost, recall_cost, llr_clip, shared_block) are traced leaves, so
+sweeping them (or vmapping over them) reuses one compilation, while new_mode, full_library,
+oracle and the library shape (k_max, dataset_capacity) are static.
 """
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ class CusumParams:
     new_cost: jax.Array           # nats charged to the "new" hypothesis every step
     recall_cost: jax.Array        # nats charged to every known hypothesis every step
     llr_clip: jax.Array           # each step's best log-ratio at most llr_clip, order kept; 0 = none
-    shared_block: jax.Array       # a block a known slot predicts like the live one is scored by the live one
+    shared_block: jax.Array       # blocks a known slot predicts like the live one: scored by the live one
     new_mode: str = struct.field(pytree_node=False, default="std")
     full_library: str = struct.field(pytree_node=False, default="stay")
 
@@ -176,12 +176,11 @@ def evidence(y, mu, var) -> Evidence:
                     obs_dim=y.shape[-1] - 1)
 
 
-def block_gaps(mu, var) -> jax.Array:
-    """[K, D] means and variances -> [K, K, 2]: between every two slots j, k, the mean over each
-    block's outputs of (mu_j - mu_k)^2 / (var_j + var_k)."""
+def block_gaps(mu, var, z) -> jax.Array:
+    """[K, D] means and variances -> [K, 2]: between every slot k and slot z, the mean over each
+    block's outputs of (mu_k - mu_z)^2 / (var_k + var_z)."""
     d = mu.shape[-1]
-    per_dim = (mu[:, None] - mu[None]) ** 2 / (var[:, None] + var[None])
-    return block_sums(per_dim) / jnp.array([d - 1.0, 1.0])
+    return block_sums((mu - mu[z]) ** 2 / (var + var[z])) / jnp.array([d - 1.0, 1.0])
 
 
 def calibrated_var(var, calibration, mode) -> jax.Array:
@@ -226,13 +225,13 @@ def ensemble_disagreement(member_means) -> jax.Array:
 
 
 def hypothesis_log_likelihoods(ev: Evidence, gap, z, params: CusumParams):
-    """(loglik_known [K_max], loglik_new), floored, from every slot's evidence [K_max, 2], the
-    slots' block gaps [K_max, K_max, 2] (block_gaps) and the live slot z, which the "new"
-    hypothesis shifts; a block slot k shares with z (gap below shared_block) counts z's likelihood."""
+    """(loglik_known [K_max], loglik_new), floored, from every slot's evidence [K_max, 2], its block
+    gaps to the live slot z [K_max, 2] (block_gaps) and z, which the "new" hypothesis shifts; a
+    block slot k shares with z (gap below shared_block) counts z's likelihood."""
     live = jax.tree.map(lambda x: x[z], ev)
     new = new_log_likelihood(live.loglik, new_hypothesis_blocks(live, params.delta, params.new_mode),
                              params.per_block)
-    known = jnp.where(gap[:, z] < params.shared_block, live.loglik, ev.loglik).sum(-1)
+    known = jnp.where(gap < params.shared_block, live.loglik, ev.loglik).sum(-1)
     return floored(known, params.density_floor), floored(new, params.density_floor)
 
 
@@ -242,12 +241,12 @@ def context_log_likelihoods(ens_cfg: EnsembleConfig, cusum_models: EnsembleState
 
     cusum_models has a leading K_max axis. Returns (loglik_known [K_max], loglik_new, disagreement):
     the combined-Gaussian log-likelihood per slot (variance calibrated per params.calibration;
-    blocks it shares with the live slot scored by the live slot), the "new" hypothesis built from live slot z (both floored), and the live ensemble's
-    disagreement at X.
+    blocks it shares with the live slot scored by the live slot), the "new" hypothesis built from
+    live slot z (both floored), and the live ensemble's disagreement at X.
     """
     y, mu, var, disagreement = context_gaussians(ens_cfg, cusum_models, obs, act, reward, next_obs)
     var = calibrated_var(var, cusum_models.calibration, params.calibration)
-    known, new = hypothesis_log_likelihoods(evidence(y, mu, var), block_gaps(mu, var), z, params)
+    known, new = hypothesis_log_likelihoods(evidence(y, mu, var), block_gaps(mu, var, z), z, params)
     return known, new, disagreement[z]
 
 

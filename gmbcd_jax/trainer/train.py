@@ -168,17 +168,19 @@ def _select(pred, new, old):
 
 def detection_trace(ens_cfg, lib: Library, tr: Transition, truth) -> dict:
     """What the detector sees at one transition, before it decides (benchmarks/detector.py replays
-    it): every slot's Evidence under each of CALIBRATIONS ([K_max, modes, 2 blocks] per field)
-    and its block gaps to every slot ([K_max, modes, K_max, 2]), each slot's ensemble disagreement, real samples and activity, the live slot and the true id."""
+    it): every slot's Evidence under each of CALIBRATIONS ([K_max, modes, 2 blocks] per field),
+    every slot's block gaps to each slot as the live one ([K_max live, modes, K_max, 2]), each
+    slot's ensemble disagreement, real samples and activity, the live slot and the true id."""
     y, mu, var, disagreement = context_gaussians(ens_cfg, lib.slots.cusum_model, tr.obs, tr.action,
                                                  tr.reward, tr.next_obs)
     calib = lib.slots.cusum_model.calibration
     cal = [calibrated_var(var, calib, m) for m in range(len(CALIBRATIONS))]
     ev = [evidence(y, mu, v) for v in cal]
     stacked = {f: jnp.stack([getattr(e, f) for e in ev], axis=1) for f in ("loglik", "logvar", "var")}
-    gap = jnp.stack([block_gaps(mu, v) for v in cal], axis=1)
-    return dict(stacked, gap=gap, disagreement=disagreement, steps=lib.slots.steps, active=lib.active, z=lib.z,
-                truth=jnp.asarray(truth, jnp.int32))
+    every_live = jnp.arange(mu.shape[0])
+    gap = jnp.stack([jax.vmap(lambda j: block_gaps(mu, v, j))(every_live) for v in cal], axis=1)
+    return dict(stacked, gap=gap, disagreement=disagreement, steps=lib.slots.steps, active=lib.active,
+                z=lib.z, truth=jnp.asarray(truth, jnp.int32))
 
 
 def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
