@@ -258,7 +258,11 @@ def make_config(algorithm: str = "game_mbcd", preset: str = "thesis",
 
 # quick preset, model-based algorithms: train every QUICK_F_SCALE x F steps with 1/10 of the SAC
 # steps per env step (SAC updates are most of a run's CPU time), SAC batches of real data only.
-QUICK_F_SCALE, QUICK_ETA_SCALE, QUICK_REAL_RATIO = 4, 0.1, 1.0
+QUICK_F_SCALE, QUICK_REAL_RATIO = 4, 1.0
+# Every model-based algorithm's SAC steps per env step at the quick preset: SB3's one until the
+# thesis's last eta drop (40K), then a fifth, as Game-MBCD's 10 -> 2. On real data SAC needs no
+# more, and its updates are the CPU's budget (3 algorithms x 2 seeds of drift_leg in 40 minutes).
+QUICK_ETA = {"eta_bounds": [40000], "eta_values": [1.0, 0.2]}
 
 
 def _adapt_algorithm(algorithm: str, preset: str) -> dict:
@@ -269,10 +273,8 @@ def _adapt_algorithm(algorithm: str, preset: str) -> dict:
                          if k in ("real_ratio", "horizon_ramp", "new_context_steps", "train_on_recall")}
     elif preset == "quick" and algorithm != "sac":
         sched.pop("sim_capacity", None)  # the preset's, sized to its smaller rollouts
-        f, eta = (sched.get(k, getattr(ScheduleConfig, k)) for k in ("f_values", "eta_values"))
-        sched["f_values"] = [v * QUICK_F_SCALE for v in f]
-        sched["eta_values"] = [v * QUICK_ETA_SCALE for v in eta]
-        sched["real_ratio"] = QUICK_REAL_RATIO
+        sched["f_values"] = [v * QUICK_F_SCALE for v in sched.get("f_values", ScheduleConfig.f_values)]
+        sched.update(QUICK_ETA, real_ratio=QUICK_REAL_RATIO)
     return d
 
 

@@ -91,3 +91,9 @@ def test_presets_resolve_for_every_algorithm():
     assert (s.new_context_steps, s.train_on_recall) == (5000, False)
     assert (mbcd.schedule.new_context_steps, mbcd.schedule.train_on_recall) == (0, True)
     assert (thesis.sac.alpha_loss, thesis.env.ctrl_cost_on) == ("log_alpha", "applied")
+    # the quick preset: every model-based algorithm's SAC on real data at one step per env step,
+    # a fifth after 40K (its F still the algorithm's, x4); the thesis preset keeps its own
+    for algo in ("game_mbcd", "mbcd", "pal"):
+        q, t = make_config(algo, "quick").schedule, make_config(algo).schedule
+        assert (tuple(q.eta_bounds), tuple(q.eta_values), q.real_ratio) == ((40000,), (1.0, 0.2), 1.0)
+        assert tuple(q.f_values) == tuple(4 * f for f in t.f_values)
