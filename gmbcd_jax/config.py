@@ -90,6 +90,10 @@ class ScheduleConfig:
         check_number(f"{where}learning_starts", self.learning_starts, lo=0, integer=True)
         check_number(f"{where}random_steps", self.random_steps, lo=0, integer=True)
         check_number(f"{where}sac_every", self.sac_every, lo=0, integer=True)
+        for i, v in enumerate(self.eta_values if self.sac_every else ()):
+            if abs(v * self.sac_every - round(v * self.sac_every)) > 1e-6:
+                raise ConfigError(f"{where}eta_values[{i}]", v, f"x sac_every ({self.sac_every}) = "
+                                  f"{v * self.sac_every:g} SAC steps a period: must be whole")
         if len(self.horizon_ramp) != 2:
             raise ConfigError(f"{where}horizon_ramp", list(self.horizon_ramp),
                               "must be [start, end] context samples ([0, 0]: no ramp)")
@@ -263,6 +267,7 @@ QUICK_F_SCALE, QUICK_REAL_RATIO = 4, 1.0
 # thesis's last eta drop (40K), then a fifth, as Game-MBCD's 10 -> 2. On real data SAC needs no
 # more, and its updates are the CPU's budget (3 algorithms x 2 seeds of drift_leg in 40 minutes).
 QUICK_ETA = {"eta_bounds": [40000], "eta_values": [1.0, 0.2]}
+QUICK_SAC_EVERY = 5  # an algorithm on its own SAC period (mbcd) steps SAC in fives: a fifth is one
 
 
 def _adapt_algorithm(algorithm: str, preset: str) -> dict:
@@ -275,6 +280,8 @@ def _adapt_algorithm(algorithm: str, preset: str) -> dict:
         sched.pop("sim_capacity", None)  # the preset's, sized to its smaller rollouts
         sched["f_values"] = [v * QUICK_F_SCALE for v in sched.get("f_values", ScheduleConfig.f_values)]
         sched.update(QUICK_ETA, real_ratio=QUICK_REAL_RATIO)
+        if sched.get("sac_every"):
+            sched["sac_every"] = QUICK_SAC_EVERY
     return d
 
 

@@ -24,6 +24,8 @@ BAD = [
     ({"schedule": {"f_values": [10, 100]}}, "schedule.f_values", "one value more"),
     ({"schedule": {"f_bounds": [5000, 250, 1], "f_values": [1, 2, 3, 4]}}, "schedule.f_bounds", "increasing"),
     ({"schedule": {"real_ratio": 2.0}}, "schedule.real_ratio", "[0, 1]"),
+    ({"schedule": {"sac_every": 1, "eta_values": [20, 15, 10, 0.2]}}, "schedule.eta_values[3]",
+     "0.2 SAC steps a period: must be whole"),
     ({"total_steps": -1000}, "total_steps", ">= 1"),
     ({"total_steps": 1500}, "total_steps", "multiple of env.episode_length"),
     ({"sac": {"gamma": 1.0}}, "sac.gamma", "[0, 1)"),
@@ -97,3 +99,4 @@ def test_presets_resolve_for_every_algorithm():
         q, t = make_config(algo, "quick").schedule, make_config(algo).schedule
         assert (tuple(q.eta_bounds), tuple(q.eta_values), q.real_ratio) == ((40000,), (1.0, 0.2), 1.0)
         assert tuple(q.f_values) == tuple(4 * f for f in t.f_values)
+    assert make_config("mbcd", "quick").schedule.sac_every == 5  # 1 and 0.2 a step: 5 and 1 a period
