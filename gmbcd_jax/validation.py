@@ -16,7 +16,8 @@ import yaml
 
 ALGORITHMS = ("game_mbcd", "mbcd", "pal", "sac")
 PRESETS = {"thesis": "Appendix-B sizes (the accelerator default)",
-           "quick": "the thesis's SAC, CPU-sized models and rollouts, the same schedule (the CPU default)",
+           "quick": ("the thesis's SAC on real data, one update per env step, CPU-sized models and "
+                     "rollouts (the CPU default)"),
            "tiny": "test-sized: 100-step episodes, MuJoCo's C physics, seconds per thousand steps"}
 INT32_MAX = 2**31 - 1  # steps and durations are int32 on the device
 MAX_SEEDS = 1024       # the seeds of an algorithm run as one vmapped batch

@@ -26,6 +26,7 @@ WINDOW_EPISODES = 5  # default attribution window of a switch to a change, in ep
 AFTER_DETECTION = 5000  # steps after a change's detecting switch whose SAC updates and rollouts are counted
 FIG_SIZE = (10, 7)   # inches; at DPI this is 1000 x 700 px
 DPI = 100
+LINE_STYLES = ("-", "--", ":", "-.")  # per algorithm, so that curves which coincide stay visible
 # Algorithms without the CUSUM detector (config.UNUSED_SECTIONS lists "cusum" for them); not
 # imported from there, since gmbcd_jax.config pulls in the whole JAX/MJX stack.
 NO_DETECTOR = ("pal", "sac")
@@ -464,7 +465,7 @@ def plot_returns(res: Results, path: str | Path) -> Path:
         ep = res.episodes[res.episodes["algorithm"] == alg]
         g = ep.groupby("t_end")["return"]
         x, m, s = g.mean().index.to_numpy(), g.mean().to_numpy(), g.std(ddof=0).to_numpy()
-        ax.plot(x, m, color=f"C{i}", lw=1.5, label=f"{alg} (n={ep['seed'].nunique()})")
+        ax.plot(x, m, color=f"C{i}", ls=LINE_STYLES[i % len(LINE_STYLES)], lw=1.5, label=f"{alg} (n={ep['seed'].nunique()})")
         ax.fill_between(x, m - s, m + s, color=f"C{i}", alpha=0.25, lw=0)
     _mark_changes(ax, contexts)
     ax.set_xlim(0, contexts[-1]["end"])
