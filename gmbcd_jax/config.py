@@ -260,8 +260,8 @@ def make_config(algorithm: str = "game_mbcd", preset: str = "thesis",
     return from_dict(Config, merged).validate()
 
 
-# quick preset, model-based algorithms: train every QUICK_F_SCALE x F steps with 1/10 of the SAC
-# steps per env step (SAC updates are most of a run's CPU time), SAC batches of real data only.
+# quick preset, model-based algorithms: fit every QUICK_F_SCALE x F steps, SAC batches of real
+# data only.
 QUICK_F_SCALE, QUICK_REAL_RATIO = 4, 1.0
 # Every model-based algorithm's SAC steps per env step at the quick preset: SB3's one until the
 # thesis's last eta drop (40K), then a fifth, as Game-MBCD's 10 -> 2. On real data SAC needs no

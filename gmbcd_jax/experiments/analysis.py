@@ -465,7 +465,8 @@ def plot_returns(res: Results, path: str | Path) -> Path:
         ep = res.episodes[res.episodes["algorithm"] == alg]
         g = ep.groupby("t_end")["return"]
         x, m, s = g.mean().index.to_numpy(), g.mean().to_numpy(), g.std(ddof=0).to_numpy()
-        ax.plot(x, m, color=f"C{i}", ls=LINE_STYLES[i % len(LINE_STYLES)], lw=1.5, label=f"{alg} (n={ep['seed'].nunique()})")
+        ax.plot(x, m, color=f"C{i}", ls=LINE_STYLES[i % len(LINE_STYLES)], lw=1.5,
+                label=f"{alg} (n={ep['seed'].nunique()})")
         ax.fill_between(x, m - s, m + s, color=f"C{i}", alpha=0.25, lw=0)
     _mark_changes(ax, contexts)
     ax.set_xlim(0, contexts[-1]["end"])
