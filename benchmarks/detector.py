@@ -18,6 +18,7 @@ Until a variant's first alarm its statistic is exactly the closed-loop detector'
 detection moves data and models. Run the chosen default in the loop to confirm (make experiment).
 
     python -m benchmarks.detector record --preset quick --seeds 8 --out runs/detector
+    python -m benchmarks.detector record --preset quick --families cycle --out runs/detector  # adds, or replaces cycle's runs
     python -m benchmarks.detector replay --out runs/detector           # the table, detector.json
     python -m benchmarks.detector record --preset tiny --families recall --seeds 16 --out runs/recall
 """
@@ -35,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gmbcd_jax.config import _merge, make_config, to_dict
+from gmbcd_jax.config import make_config, merge, to_dict
 from gmbcd_jax.detection.cusum import (CALIBRATIONS, CusumConfig, Evidence, cusum_decide,
                                        cusum_gate, cusum_statistics, hypothesis_log_likelihoods)
 from gmbcd_jax.envs import schedules
@@ -73,17 +74,35 @@ def scenario(family: str, seed: int, steps: int) -> schedules.Scenario:
     return schedules.builtin(family, steps, pad_to=PAD)
 
 
+def _earlier_records(out: str, meta: dict, fresh: bool) -> list[dict]:
+    """The records out/meta.json already holds (none when fresh or absent); an error naming the
+    field when they were made with another algorithm, preset, length or config."""
+    path = os.path.join(out, "meta.json")
+    if fresh or not os.path.exists(path):
+        return []
+    with open(path) as f:
+        old = json.load(f)
+    for key in ("algorithm", "preset", "steps", "config"):
+        if old[key] != meta[key]:
+            raise ConfigError("--out", out, f"holds runs recorded with another {key} ({path}): "
+                              "pass --fresh to replace them, or another --out")
+    return old.get("records") or [{k: old[k] for k in ("runs", "device", "wall_s")}]
+
+
 def record(algorithm: str, preset: str, families, seeds, steps: int, out: str, overrides=None,
-           log=print) -> None:
-    """Trains families x seeds with the oracle and saves each run's trace to out/<family>_<seed>.npz."""
+           fresh: bool = False, log=print) -> None:
+    """Trains families x seeds with the oracle and saves each run's trace to out/<family>_<seed>.npz;
+    out/meta.json lists every run out holds, this record's and earlier ones' of the same config."""
     over = dict(overrides or {})
     if "recall" in families:
         if list(families) != ["recall"]:
             raise ConfigError("families", list(families), "'recall' is recorded alone (its own length)")
-        over, steps = _merge(RECALL_SETTINGS, over), sum(c["duration"] for c in RECALL_CONTEXTS)
+        over, steps = merge(RECALL_SETTINGS, over), sum(c["duration"] for c in RECALL_CONTEXTS)
     cusum = {**over.get("cusum", {}), "oracle": True}
     cfg = make_config(algorithm, preset, {**over, "total_steps": steps, "trace_detection": True,
                                           "cusum": cusum})
+    meta = {"algorithm": algorithm, "preset": preset, "steps": steps, "config": to_dict(cfg)}
+    earlier = _earlier_records(out, json.loads(json.dumps(meta)), fresh)
     runs = [(f, s) for f in families for s in seeds]
     batch = BatchRun(cfg, [scenario(f, s, steps) for f, s in runs], [s for _, s in runs])
     chunk = batch.chunk(cfg.chunk_episodes)
@@ -100,11 +119,20 @@ def record(algorithm: str, preset: str, families, seeds, steps: int, out: str, o
         np.savez_compressed(os.path.join(out, f"{family}_{seed}.npz"),
                             **{k: np.concatenate([p[k][r] for p in parts])
                                for k in TRACE_FIELDS + EPISODE_FIELDS})
-    meta = {"algorithm": algorithm, "preset": preset, "steps": steps, "runs": runs,
-            "config": to_dict(cfg), "device": jax.devices()[0].device_kind,
+    mine = {"runs": runs, "device": jax.devices()[0].device_kind,
             "wall_s": round(time.perf_counter() - t0, 1)}
     with open(os.path.join(out, "meta.json"), "w") as f:
-        json.dump(meta, f, indent=1)
+        json.dump(with_record(meta, earlier, mine), f, indent=1)
+
+
+def with_record(meta: dict, earlier: list[dict], mine: dict) -> dict:
+    """meta listing the runs of the earlier records and mine (mine replaces an earlier record
+    whose runs it all holds), their devices and summed wall time."""
+    runs = set(map(tuple, mine["runs"]))
+    records = [r for r in earlier if not set(map(tuple, r["runs"])) <= runs] + [mine]
+    return {**meta, "runs": list(dict.fromkeys(tuple(r) for rec in records for r in rec["runs"])),
+            "device": ", ".join(dict.fromkeys(r["device"] for r in records)),
+            "wall_s": round(sum(r["wall_s"] for r in records), 1), "records": records}
 
 
 def variant_params(base: CusumConfig, variant: dict):
@@ -252,13 +280,14 @@ def main(argv=None) -> None:
     rec.add_argument("--seeds", type=int, default=8)
     rec.add_argument("--steps", type=int, default=60000)
     rec.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE")
+    rec.add_argument("--fresh", action="store_true", help="replace out's earlier records")
     rep = sub.add_parser("replay")
     for p in (rec, rep):
         p.add_argument("--out", default=os.path.join("runs", "detector"))
     a = ap.parse_args(argv)
     if a.cmd == "record":
         record(a.algorithm, a.preset, a.families.split(","), list(range(a.seeds)), a.steps, a.out,
-               set_overrides(a.set))
+               set_overrides(a.set), a.fresh)
     res = replay(a.out)
     print(table(res))
 

@@ -255,7 +255,7 @@ def make_config(algorithm: str = "game_mbcd", preset: str = "thesis",
         if section in overrides:
             raise ConfigError(section, overrides[section],
                               f"is not used by algorithm {algorithm!r}: remove it")
-    merged = _merge(_merge(PRESET_DEFAULTS[preset], _adapt_algorithm(algorithm, preset)), overrides)
+    merged = merge(merge(PRESET_DEFAULTS[preset], _adapt_algorithm(algorithm, preset)), overrides)
     merged["algorithm"] = algorithm
     return from_dict(Config, merged).validate()
 
@@ -285,10 +285,11 @@ def _adapt_algorithm(algorithm: str, preset: str) -> dict:
     return d
 
 
-def _merge(base: Mapping, top: Mapping) -> dict:
+def merge(base: Mapping, top: Mapping) -> dict:
+    """base with top's values over it, nested mappings merged key by key."""
     out = dict(base)
     for k, v in top.items():
-        out[k] = _merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else v
+        out[k] = merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else v
     return out
 
 

@@ -1,12 +1,16 @@
 """benchmarks/detector.py: its replay is the trainer's detector, its scoring counts by the rules."""
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from benchmarks import detector
 from gmbcd_jax.config import make_config
 from gmbcd_jax.envs import schedules
 from gmbcd_jax.trainer.runner import BatchRun
+from gmbcd_jax.validation import ConfigError
 
 # gates open from 100 samples, no floor, a low threshold: switches within a 1500-step tiny run
 LOOSE = {"h": 100.0, "min_steps": 300, "disagreement_gate": 1e6, "density_floor": 0.0, "llr_clip": 8.0}
@@ -71,3 +75,24 @@ def test_random_family_scenarios_differ_per_seed_and_revisit():
     assert not np.array_equal(np.asarray(a.start), np.asarray(b.start))
     ids = [int(i) for i, d in zip(np.asarray(a.truth_id), np.asarray(a.duration)) if d > 0]
     assert len(ids) > len(set(ids)) and ids[0] == 0  # starts healthy, some context recurs
+
+
+def test_records_of_one_config_add_up_in_one_folder_and_others_are_refused(tmp_path):
+    """A second record into out adds its runs to out's meta.json (a re-recorded family replaces
+    its earlier record); a record of another length or config is refused before training, naming
+    --out, unless fresh."""
+    meta = {"algorithm": "game_mbcd", "preset": "quick", "steps": 60000, "config": {"cusum": {"h": 100.0}}}
+    cycle = {"runs": [["cycle", 0], ["cycle", 1]], "device": "cpu", "wall_s": 10.0}
+    (tmp_path / "meta.json").write_text(json.dumps({**meta, **cycle}))  # a record's meta without "records"
+    earlier = detector._earlier_records(str(tmp_path), meta, fresh=False)
+    assert earlier == [cycle]
+    both = detector.with_record(meta, earlier, {"runs": [("random", 0)], "device": "NVIDIA H100", "wall_s": 5.0})
+    assert both["runs"] == [("cycle", 0), ("cycle", 1), ("random", 0)] and both["wall_s"] == 15.0
+    assert both["device"] == "cpu, NVIDIA H100"
+    again = detector.with_record(meta, both["records"], {**cycle, "wall_s": 12.0})
+    assert again["runs"] == [("random", 0), ("cycle", 0), ("cycle", 1)] and again["wall_s"] == 17.0
+    for key, value in (("steps", 30000), ("config", {"cusum": {"h": 60.0}})):
+        with pytest.raises(ConfigError) as e:
+            detector._earlier_records(str(tmp_path), {**meta, key: value}, fresh=False)
+        assert e.value.field == "--out" and key in str(e.value) and "--fresh" in str(e.value)
+        assert detector._earlier_records(str(tmp_path), {**meta, key: value}, fresh=True) == []
