@@ -19,7 +19,7 @@ detection moves data and models. Run the chosen default in the loop to confirm (
 
     python -m benchmarks.detector record --preset quick --seeds 8 --out runs/detector
     python -m benchmarks.detector record --preset quick --families cycle --out runs/detector  # adds, or replaces cycle's runs
-    python -m benchmarks.detector replay --out runs/detector           # the table, detector.json
+    python -m benchmarks.detector replay --out runs/detector --top 10  # best variants and the default; detector.json
     python -m benchmarks.detector record --preset tiny --families recall --seeds 16 --out runs/recall
 """
 from __future__ import annotations
@@ -243,11 +243,31 @@ def replay(out: str, grid: dict | None = None, log=print) -> dict:
             rows.append({"variant": variant, "family": family, **summarize(mine, meta["steps"]),
                          "per_run": mine})
     result = {"meta": {k: meta[k] for k in ("algorithm", "preset", "steps", "runs", "device")},
+              "default": {k: getattr(base, k) for k in grid},
               "base": {k: getattr(base, k) for k in ("h", "delta", "min_steps", "disagreement_gate",
                                                      "density_floor")}, "rows": rows}
     with open(os.path.join(out, "detector.json"), "w") as f:
         json.dump(result, f, indent=1)
     return result
+
+
+def ranked(result: dict) -> list[dict]:
+    """Variants best first: fewest runs with a false alarm, then the largest share of changes
+    found within 200 steps, then of revisits recalled (over all families)."""
+    per = {}
+    for r in result["rows"]:
+        v = per.setdefault(json.dumps(r["variant"], sort_keys=True),
+                           {"variant": r["variant"], "runs_with_false_alarm": 0, "changes": 0,
+                            "within": 0.0, "revisits": 0, "recalled": 0.0})
+        v["runs_with_false_alarm"] += r["runs_with_false_alarm"]
+        v["changes"] += r["changes"]
+        v["within"] += (r["found_within_200"] or 0.0) * r["changes"]
+        v["revisits"] += r["revisits"]
+        v["recalled"] += (r["recalled"] or 0.0) * r["revisits"]
+    rows = [{"variant": v["variant"], "runs_with_false_alarm": v["runs_with_false_alarm"],
+             "found_within_200": v["within"] / max(v["changes"], 1),
+             "recalled": v["recalled"] / max(v["revisits"], 1)} for v in per.values()]
+    return sorted(rows, key=lambda v: (v["runs_with_false_alarm"], -v["found_within_200"], -v["recalled"]))
 
 
 def table(result: dict, only=None) -> str:
@@ -284,12 +304,15 @@ def main(argv=None) -> None:
     rep = sub.add_parser("replay")
     for p in (rec, rep):
         p.add_argument("--out", default=os.path.join("runs", "detector"))
+        p.add_argument("--top", type=int, default=10, help="table the best variants and the recorded default")
     a = ap.parse_args(argv)
     if a.cmd == "record":
         record(a.algorithm, a.preset, a.families.split(","), list(range(a.seeds)), a.steps, a.out,
                set_overrides(a.set), a.fresh)
     res = replay(a.out)
-    print(table(res))
+    default = {k: res["default"][k] for k in GRID}
+    best = [json.dumps(v["variant"], sort_keys=True) for v in ranked(res)[:a.top]]
+    print(table(res, only=lambda v: v == default or json.dumps(v, sort_keys=True) in best))
 
 
 if __name__ == "__main__":

@@ -96,3 +96,15 @@ def test_records_of_one_config_add_up_in_one_folder_and_others_are_refused(tmp_p
             detector._earlier_records(str(tmp_path), {**meta, key: value}, fresh=False)
         assert e.value.field == "--out" and key in str(e.value) and "--fresh" in str(e.value)
         assert detector._earlier_records(str(tmp_path), {**meta, key: value}, fresh=True) == []
+
+
+def test_ranked_puts_variants_without_false_alarms_first_then_the_most_found_and_recalled():
+    row = lambda v, fam, fa, within, rec: {"variant": {"c": v}, "family": fam, "runs_with_false_alarm": fa,
+                                           "changes": 0 if within is None else 4, "found_within_200": within,
+                                           "revisits": 0 if rec is None else 2, "recalled": rec}
+    result = {"rows": [row(0, "cycle", 0, 0.5, 1.0), row(0, "stationary", 1, None, None),
+                       row(1, "cycle", 0, 0.75, 0.5), row(1, "stationary", 0, None, None),
+                       row(2, "cycle", 0, 0.75, 1.0), row(2, "stationary", 0, None, None)]}
+    order = [(v["variant"]["c"], v["runs_with_false_alarm"], v["found_within_200"], v["recalled"])
+             for v in detector.ranked(result)]
+    assert order == [(2, 0, 0.75, 1.0), (1, 0, 0.75, 0.5), (0, 1, 0.5, 1.0)]
