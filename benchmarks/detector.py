@@ -19,7 +19,7 @@ detection moves data and models. Run the chosen default in the loop to confirm (
 
     python -m benchmarks.detector record --preset quick --seeds 8 --out runs/detector
     python -m benchmarks.detector record --preset quick --families cycle --out runs/detector  # adds, or replaces cycle's runs
-    python -m benchmarks.detector replay --out runs/detector --top 10  # best variants and the default; detector.json
+    python -m benchmarks.detector replay --out runs/detector --top 10  # best variants first, then the default; detector.json
     python -m benchmarks.detector record --preset tiny --families recall --seeds 16 --out runs/recall
 """
 from __future__ import annotations
@@ -218,13 +218,15 @@ GRID = {"new_shift": ("joint", "per_block"), "calibration": CALIBRATIONS, "new_c
 
 def replay(out: str, grid: dict | None = None, log=print) -> dict:
     """Every variant of the grid (the product of its values over the recorded preset's cusum
-    settings) on every recorded run; writes out/detector.json and returns it."""
+    settings) and the recorded default on every recorded run; writes out/detector.json and returns it."""
     with open(os.path.join(out, "meta.json")) as f:
         meta = json.load(f)
     base = CusumConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in meta["config"]["cusum"].items()
                           if k not in ("oracle",)})
     grid = grid or GRID
+    default = {k: getattr(base, k) for k in grid}
     variants = [dict(zip(grid, vals)) for vals in itertools.product(*grid.values())]
+    variants += [default] if default not in variants else []
     runs = [tuple(r) for r in meta["runs"]]
     traces = [dict(np.load(os.path.join(out, f"{f}_{s}.npz"))) for f, s in runs]
     stacked = {k: jnp.asarray(np.stack([t[k] for t in traces])) for k in TRACE_FIELDS}
@@ -243,7 +245,7 @@ def replay(out: str, grid: dict | None = None, log=print) -> dict:
             rows.append({"variant": variant, "family": family, **summarize(mine, meta["steps"]),
                          "per_run": mine})
     result = {"meta": {k: meta[k] for k in ("algorithm", "preset", "steps", "runs", "device")},
-              "default": {k: getattr(base, k) for k in grid},
+              "default": default,
               "base": {k: getattr(base, k) for k in ("h", "delta", "min_steps", "disagreement_gate",
                                                      "density_floor")}, "rows": rows}
     with open(os.path.join(out, "detector.json"), "w") as f:
@@ -252,35 +254,34 @@ def replay(out: str, grid: dict | None = None, log=print) -> dict:
 
 
 def ranked(result: dict) -> list[dict]:
-    """Variants best first: fewest runs with a false alarm, then the largest share of changes
-    found within 200 steps, then of revisits recalled (over all families)."""
+    """Variants best first, over all families: fewest runs with a false alarm, then the largest
+    share of changes handled right within 200 steps (found, and a new context on a first visit or
+    the right one recalled on a revisit)."""
     per = {}
     for r in result["rows"]:
         v = per.setdefault(json.dumps(r["variant"], sort_keys=True),
-                           {"variant": r["variant"], "runs_with_false_alarm": 0, "changes": 0,
-                            "within": 0.0, "revisits": 0, "recalled": 0.0})
+                           {"variant": r["variant"], "runs_with_false_alarm": 0, "changes": []})
         v["runs_with_false_alarm"] += r["runs_with_false_alarm"]
-        v["changes"] += r["changes"]
-        v["within"] += (r["found_within_200"] or 0.0) * r["changes"]
-        v["revisits"] += r["revisits"]
-        v["recalled"] += (r["recalled"] or 0.0) * r["revisits"]
+        v["changes"] += [c for run in r["per_run"] for c in run["changes"]]
     rows = [{"variant": v["variant"], "runs_with_false_alarm": v["runs_with_false_alarm"],
-             "found_within_200": v["within"] / max(v["changes"], 1),
-             "recalled": v["recalled"] / max(v["revisits"], 1)} for v in per.values()]
-    return sorted(rows, key=lambda v: (v["runs_with_false_alarm"], -v["found_within_200"], -v["recalled"]))
+             "right_within_200": float(np.mean([c["right"] and c["delay"] is not None and c["delay"] <= DELAY_OK
+                                                for c in v["changes"]])) if v["changes"] else 1.0}
+            for v in per.values()]
+    return sorted(rows, key=lambda v: (v["runs_with_false_alarm"], -v["right_within_200"]))
 
 
-def table(result: dict, only=None) -> str:
-    """Markdown: one line per variant x family (only: a predicate on the variant)."""
+def table(result: dict, variants=None) -> str:
+    """Markdown: one line per variant x family (variants: those to table, in this order; all by default)."""
     keys = list(result["rows"][0]["variant"]) if result["rows"] else []
     head = ("| " + " | ".join(keys) + " | family | false alarms / 60K (mean, max) | "
             "found ≤ 200 | delay median (max) | new on first visit | revisits recalled |")
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
     pct = lambda x: "-" if x is None else f"{100 * x:.0f}%"
-    for r in result["rows"]:
+    rows = result["rows"]
+    if variants is not None:
+        rows = [r for v in variants for r in rows if r["variant"] == v]
+    for r in rows:
         v = r["variant"]
-        if only and not only(v):
-            continue
         lines.append("| " + " | ".join(f"{v[k]:g}" if isinstance(v[k], float) else str(v[k]) for k in keys)
                      + f" | {r['family']} | {r['false_alarms_per_60k_mean']:.2f}, {r['false_alarms_per_60k_max']:.0f} | "
                      f"{pct(r['found_within_200'])} | {r['delay_median'] if r['delay_median'] is not None else '-'} "
@@ -310,9 +311,8 @@ def main(argv=None) -> None:
         record(a.algorithm, a.preset, a.families.split(","), list(range(a.seeds)), a.steps, a.out,
                set_overrides(a.set), a.fresh)
     res = replay(a.out)
-    default = {k: res["default"][k] for k in GRID}
-    best = [json.dumps(v["variant"], sort_keys=True) for v in ranked(res)[:a.top]]
-    print(table(res, only=lambda v: v == default or json.dumps(v, sort_keys=True) in best))
+    best = [v["variant"] for v in ranked(res)[:a.top]]
+    print(table(res, best + [res["default"]] * (res["default"] not in best)))
 
 
 if __name__ == "__main__":

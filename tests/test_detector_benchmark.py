@@ -98,13 +98,14 @@ def test_records_of_one_config_add_up_in_one_folder_and_others_are_refused(tmp_p
         assert detector._earlier_records(str(tmp_path), {**meta, key: value}, fresh=True) == []
 
 
-def test_ranked_puts_variants_without_false_alarms_first_then_the_most_found_and_recalled():
-    row = lambda v, fam, fa, within, rec: {"variant": {"c": v}, "family": fam, "runs_with_false_alarm": fa,
-                                           "changes": 0 if within is None else 4, "found_within_200": within,
-                                           "revisits": 0 if rec is None else 2, "recalled": rec}
-    result = {"rows": [row(0, "cycle", 0, 0.5, 1.0), row(0, "stationary", 1, None, None),
-                       row(1, "cycle", 0, 0.75, 0.5), row(1, "stationary", 0, None, None),
-                       row(2, "cycle", 0, 0.75, 1.0), row(2, "stationary", 0, None, None)]}
-    order = [(v["variant"]["c"], v["runs_with_false_alarm"], v["found_within_200"], v["recalled"])
-             for v in detector.ranked(result)]
-    assert order == [(2, 0, 0.75, 1.0), (1, 0, 0.75, 0.5), (0, 1, 0.5, 1.0)]
+def test_ranked_puts_variants_without_false_alarms_first_then_the_most_changes_handled_right():
+    change = lambda delay, right: {"step": 0, "delay": delay, "revisit": False, "right": right}
+    row = lambda v, fam, fa, changes: {"variant": {"c": v}, "family": fam, "runs_with_false_alarm": fa,
+                                       "per_run": [{"changes": changes}]}
+    result = {"rows": [row(0, "cycle", 0, [change(10, True)] * 4), row(0, "stationary", 1, []),
+                       row(1, "cycle", 0, [change(10, True), change(300, True), change(5, False), change(None, False)]),
+                       row(1, "stationary", 0, []),
+                       row(2, "cycle", 0, [change(10, True), change(20, True), change(200, True), change(201, True)]),
+                       row(2, "stationary", 0, [])]}
+    order = [(v["variant"]["c"], v["runs_with_false_alarm"], v["right_within_200"]) for v in detector.ranked(result)]
+    assert order == [(2, 0, 0.75), (1, 0, 0.25), (0, 1, 1.0)]
