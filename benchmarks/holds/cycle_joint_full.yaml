@@ -1,0 +1,9 @@
+# cycle at 60K, game_mbcd, the detector the quick replay ranks best (issue 32): joint, calibration full, no reference value, clip 10, shared_block 1.
+name: cycle_joint_full
+scenario: cycle
+algorithms: [game_mbcd]
+seeds: 4
+steps: 60000
+overrides:
+  quick:
+    cusum: {new_shift: joint, calibration: full, new_cost: 0.0, recall_cost: 0.0, llr_clip: 10.0, shared_block: 1.0}
