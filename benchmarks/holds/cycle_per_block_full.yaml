@@ -1,4 +1,4 @@
-# cycle at 60K, game_mbcd, the detector the quick replay ranks best (issue 32): per_block, calibration full, no reference value, clip 10, shared_block 1.
+# cycle at 60K, game_mbcd, the detector the quick replay ranks best (issue 32): per_block, calibration full, a reference value of 5 on "new" and 2 on the known hypotheses, clip 10, shared_block 1.
 name: cycle_per_block_full
 scenario: cycle
 algorithms: [game_mbcd]
@@ -6,4 +6,4 @@ seeds: 4
 steps: 60000
 overrides:
   quick:
-    cusum: {new_shift: per_block, calibration: full, new_cost: 0.0, recall_cost: 0.0, llr_clip: 10.0, shared_block: 1.0}
+    cusum: {new_shift: per_block, calibration: full, new_cost: 5.0, recall_cost: 2.0, llr_clip: 10.0, shared_block: 1.0}
