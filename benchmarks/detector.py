@@ -82,6 +82,7 @@ def _earlier_records(out: str, meta: dict, fresh: bool) -> list[dict]:
         return []
     with open(path) as f:
         old = json.load(f)
+    meta = json.loads(json.dumps(meta))  # as it reads back: tuples as lists
     for key in ("algorithm", "preset", "steps", "config"):
         if old[key] != meta[key]:
             raise ConfigError("--out", out, f"holds runs recorded with another {key} ({path}): "
@@ -102,7 +103,7 @@ def record(algorithm: str, preset: str, families, seeds, steps: int, out: str, o
     cfg = make_config(algorithm, preset, {**over, "total_steps": steps, "trace_detection": True,
                                           "cusum": cusum})
     meta = {"algorithm": algorithm, "preset": preset, "steps": steps, "config": to_dict(cfg)}
-    earlier = _earlier_records(out, json.loads(json.dumps(meta)), fresh)
+    earlier = _earlier_records(out, meta, fresh)
     runs = [(f, s) for f in families for s in seeds]
     batch = BatchRun(cfg, [scenario(f, s, steps) for f, s in runs], [s for _, s in runs])
     chunk = batch.chunk(cfg.chunk_episodes)
@@ -188,6 +189,11 @@ def score(alarm: np.ndarray, target: np.ndarray, truth: np.ndarray, z_oracle: np
     return {"changes": changes, "false_alarms": len(false), "false_alarm_steps": false[:20]}
 
 
+def _in_time(change: dict) -> bool:
+    """The change was found within DELAY_OK steps."""
+    return change["delay"] is not None and change["delay"] <= DELAY_OK
+
+
 def summarize(scores: list[dict], steps: int) -> dict:
     """Per variant x family: false alarms per 60K steps (mean, max over runs), delays and shares."""
     changes = [c for s in scores for c in s["changes"]]
@@ -199,7 +205,7 @@ def summarize(scores: list[dict], steps: int) -> dict:
     return {"runs": len(scores), "false_alarms_per_60k_mean": float(fa.mean()),
             "false_alarms_per_60k_max": float(fa.max()), "runs_with_false_alarm": int((fa > 0).sum()),
             "changes": len(changes), "found": len(delays),
-            "found_within_200": share(changes, lambda c: c["delay"] is not None and c["delay"] <= DELAY_OK),
+            "found_within_200": share(changes, _in_time),
             "delay_median": float(np.median(delays)) if delays else None,
             "delay_max": int(max(delays)) if delays else None,
             "new_on_first_visit": share(first, lambda c: c["right"]),
@@ -264,8 +270,7 @@ def ranked(result: dict) -> list[dict]:
         v["runs_with_false_alarm"] += r["runs_with_false_alarm"]
         v["changes"] += [c for run in r["per_run"] for c in run["changes"]]
     rows = [{"variant": v["variant"], "runs_with_false_alarm": v["runs_with_false_alarm"],
-             "right_within_200": float(np.mean([c["right"] and c["delay"] is not None and c["delay"] <= DELAY_OK
-                                                for c in v["changes"]])) if v["changes"] else 1.0}
+             "right_within_200": float(np.mean([c["right"] and _in_time(c) for c in v["changes"]])) if v["changes"] else 1.0}
             for v in per.values()]
     return sorted(rows, key=lambda v: (v["runs_with_false_alarm"], -v["right_within_200"]))
 
