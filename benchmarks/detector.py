@@ -13,9 +13,13 @@ slot; at each of its alarms it scores the alarm and then takes the true context'
 the oracle holds), so every alarm is judged on the models a perfectly segmented run has: the
 first alarm in a true context after its change is that change's detection (delay; a first visit
 should open a new context, a revisit recall the context's slot), any other alarm is a false one.
-Until a variant's first alarm its statistic is exactly the closed-loop detector's on the same run
-(tests/test_benchmarks.py checks it); after that it is an open-loop estimate: in a real run a
-detection moves data and models. Run the chosen default in the loop to confirm (make experiment).
+Until a variant's first alarm its statistic is exactly the closed-loop detector's on the run the
+evidence came from (tests/test_detector_benchmark.py checks it); after that it is an open-loop
+estimate: in a real run a detection moves data and models. An oracle recording is a closed-loop
+run's trajectory only up to the first true change and at the batch it was recorded in: the same
+seed in a batch of another size rounds otherwise from the first policy step on, and the contacts
+amplify it, so a replay and a closed-loop run of one seed are two samples. Run the chosen default
+in the loop to confirm (make experiment).
 
     python -m benchmarks.detector record --preset quick --seeds 8 --out runs/detector
     python -m benchmarks.detector record --preset quick --families cycle --out runs/detector  # adds, or replaces cycle's runs
