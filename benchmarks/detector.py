@@ -44,6 +44,7 @@ from gmbcd_jax.config import make_config, merge, to_dict
 from gmbcd_jax.detection.cusum import (CALIBRATIONS, CusumConfig, Evidence, cusum_decide,
                                        cusum_gate, cusum_statistics, hypothesis_log_likelihoods)
 from gmbcd_jax.envs import schedules
+from gmbcd_jax.experiments.analysis import PROMPT_STEPS
 from gmbcd_jax.trainer.runner import BatchRun
 from gmbcd_jax.validation import ConfigError
 
@@ -63,7 +64,6 @@ RECALL_SETTINGS = {"total_steps": 3700, "chunk_episodes": 5,
                              "shared_block": 2.0}}
 PAD = 11            # contexts per scenario (the random family's 6 stationary + 5 placeholders)
 RANDOM = dict(n_stationary=6, min_duration=7000, max_duration=13000, p_drift=0.0)
-DELAY_OK = 200      # the target: every change found within this many steps
 EPISODE_FIELDS = ("ret", "eval_return", "eval_velocity")  # per episode: the runs' learning curves
 TRACE_FIELDS = ("loglik", "logvar", "var", "gap", "disagreement", "steps", "active", "z", "truth")
 
@@ -194,8 +194,8 @@ def score(alarm: np.ndarray, target: np.ndarray, truth: np.ndarray, z_oracle: np
 
 
 def _in_time(change: dict) -> bool:
-    """The change was found within DELAY_OK steps."""
-    return change["delay"] is not None and change["delay"] <= DELAY_OK
+    """The change was found within PROMPT_STEPS steps (the target)."""
+    return change["delay"] is not None and change["delay"] <= PROMPT_STEPS
 
 
 def summarize(scores: list[dict], steps: int) -> dict:

@@ -107,7 +107,8 @@ def test_every_output_is_written_with_its_keys(written):
             "definitions", "parameters"} <= set(s)
     assert list(s["algorithms"]) == ["game_mbcd", "pal"]
     keys = {"n_seeds", "has_detector", "mean_return_per_context", "pre_change_level", "drop",
-            "recovery_steps", "final_return", "auc", "detection_delay", "new_at_detection",
+            "recovery_steps", "final_return", "auc", "detection_delay", "new_at_detection", "right_context",
+            "handled_right",
             "false_alarms", "drift_switches", "full_refusals", "contexts_created", "loglik_slope"}
     for a in s["algorithms"].values():
         assert keys <= set(a)
@@ -180,6 +181,30 @@ def test_detection_metrics_match_hand_count(written):
     assert not p["has_detector"] and g["has_detector"]
     assert p["detection_delay"][0]["n"] == 0 and p["false_alarms"]["mean"] == 0.0
     assert p["contexts_created"]["mean"] == 1.0
+
+
+def test_right_context_on_first_visits_and_revisits(written):
+    d, _ = written
+    s = json.loads((d / "summary.json").read_text())
+    for seed in SEEDS["game_mbcd"]:  # the abrupt change opens a new context 150 + 10 seed steps late
+        got = s["per_seed"]["game_mbcd"][str(seed)]
+        assert got["right_context"] == [1.0, None, None] and got["handled_right"] == 1.0
+    # truth ids A B A C B A; one case per change, by hand
+    cycle = analysis.true_contexts({"contexts": [
+        dict(type="stationary", duration=1000, start=1000 * i, truth_id=t) for i, t in enumerate((0, 1, 0, 2, 1, 0))]})
+    rows = [(1100, 0, 1, True),   # B first visit, new after 100 steps: right, prompt
+            (2300, 1, 0, False),  # A revisit, context 0 recalled after 300 steps: right, late
+            (3050, 0, 1, False),  # C first visit, B's context recalled: wrong
+            (4050, 1, 2, True),   # B revisit, a new context: wrong
+            (4500, 2, 1, False)]  # within the window after 4000; A (5000) is never detected
+    ev = pd.DataFrame(rows, columns=["step", "source", "target", "was_new"]).assign(full=False)
+    ep = pd.DataFrame({"t_end": np.arange(100, 6001, 100), "return": 0.0, "n_contexts": 3})
+    got = analysis.run_metrics(ep, ev, cycle, window=500)
+    np.testing.assert_allclose(got["detection_delay"], [100, 300, 50, 50, np.nan])
+    assert got["right_context"] == [1.0, 1.0, 0.0, 0.0, 0.0]
+    assert got["handled_right"] == pytest.approx(1 / 5)
+    assert analysis.slot_truths(ev["step"].to_numpy(), ev["target"].to_numpy(), ev["was_new"].to_numpy(),
+                                cycle) == {0: 0, 1: 1, 2: 1}
 
 
 def test_window_and_loglik_slope(written, tmp_path):

@@ -24,6 +24,7 @@ N_FINAL = 5          # last episodes that give the final return
 RECOVER_SHARE = 0.9  # share of the drop to win back
 WINDOW_EPISODES = 5  # default attribution window of a switch to a change, in episodes
 AFTER_DETECTION = 5000  # steps after a change's detecting switch whose SAC updates and rollouts are counted
+PROMPT_STEPS = 200   # a detection this many steps after its change or fewer is prompt
 FIG_SIZE = (10, 7)   # inches; at DPI this is 1000 x 700 px
 DPI = 100
 LINE_STYLES = ("-", "--", ":", "-.")  # per algorithm, so that curves which coincide stay visible
@@ -66,6 +67,13 @@ DEFINITIONS = {
                        "'not detected' if none (for a drift a missing switch is what following "
                        "the drift means). 'new at detection': share of seeds whose detecting "
                        "switch created a context (a recall of a recurring context should not).",
+    "right context": "per abrupt change, whether its detecting switch went where it should: a "
+                     "new context on the first visit of the post-change truth id, on a revisit "
+                     "the detected context created while that truth id held (context 0: the "
+                     "first true context's) and no new one; 0 if not detected; other changes: "
+                     "undefined.",
+    "handled right": "share of the run's abrupt changes detected with the right context at most "
+                     "{prompt} steps after the change.",
     "false alarms": "switches not attributable to a true change: a switch is attributed to a "
                     "change when it is that change's detecting switch or falls less than window = "
                     "{window} steps after the latest change at or before it; otherwise, inside "
@@ -138,10 +146,15 @@ def distinct_stationary(contexts: Sequence[Mapping[str, Any]]) -> int:
     return len({c["truth_id"] for c in contexts if c["type"] == "stationary"})
 
 
+def context_at(step: np.ndarray, contexts: Sequence[Mapping[str, Any]]) -> np.ndarray:
+    """Index of the true context holding at each step."""
+    starts = np.array([c["start"] for c in contexts])
+    return np.clip(np.searchsorted(starts, np.asarray(step), side="right") - 1, 0, len(starts) - 1)
+
+
 def episode_context(t_end: np.ndarray, contexts: Sequence[Mapping[str, Any]]) -> np.ndarray:
     """Index of the true context holding at each episode's last step t_end - 1."""
-    starts = np.array([c["start"] for c in contexts])
-    return np.clip(np.searchsorted(starts, np.asarray(t_end) - 1, side="right") - 1, 0, len(starts) - 1)
+    return context_at(np.asarray(t_end) - 1, contexts)
 
 
 # ---- per-run return metrics (arrays sorted by t_end) ------------------------------------------
@@ -191,6 +204,30 @@ def detection_delay(ev_step: np.ndarray, ev_target: np.ndarray, is_switch: np.nd
     return (float(ev_step[hit[0]] - step), int(hit[0])) if hit.size else (math.nan, -1)
 
 
+def slot_truths(ev_step: np.ndarray, ev_target: np.ndarray, was_new: np.ndarray,
+                contexts: Sequence[Mapping[str, Any]]) -> dict[int, int]:
+    """Per detected context, the truth id holding when it was created (context 0: the first's)."""
+    out = {0: int(contexts[0]["truth_id"])}
+    for i in np.flatnonzero(was_new):
+        out[int(ev_target[i])] = int(contexts[int(context_at(ev_step[i], contexts))]["truth_id"])
+    return out
+
+
+def right_context(change: Mapping[str, Any], event: int, ev_target: np.ndarray, was_new: np.ndarray,
+                  slots: Mapping[int, int], contexts: Sequence[Mapping[str, Any]]) -> float:
+    """1.0 if the abrupt change's detecting event (-1: none) created a context on a first visit or
+    recalled the truth's context on a revisit, else 0.0; NaN for other changes."""
+    if change["kind"] != "abrupt":
+        return math.nan
+    if event < 0:
+        return 0.0
+    truth = int(contexts[change["post_context"]]["truth_id"])
+    revisit = truth in {int(c["truth_id"]) for c in contexts[:change["post_context"]]}
+    if not revisit:
+        return float(was_new[event])
+    return float(not was_new[event] and slots.get(int(ev_target[event])) == truth)
+
+
 def classify_switches(ev_step: np.ndarray, changes: Sequence[Mapping[str, Any]],
                       contexts: Sequence[Mapping[str, Any]], window: int,
                       detecting: Sequence[int] = ()) -> np.ndarray:
@@ -220,6 +257,9 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
     per_change = [drop_and_recovery(t_end, ret, c["step"], c["post_end"], k, n_post) for c in changes]
     detections = [detection_delay(ev_step, ev_target, is_switch, c["step"], c["post_end"]) for c in changes]
     kinds = classify_switches(ev_step, changes, contexts, window, [d[1] for d in detections])[is_switch]
+    slots = slot_truths(ev_step, ev_target, was_new, contexts)
+    right = [right_context(c, d[1], ev_target, was_new, slots, contexts) for c, d in zip(changes, detections)]
+    prompt = [r * (d[0] <= PROMPT_STEPS) for r, d, c in zip(right, detections, changes) if c["kind"] == "abrupt"]
     ev_ret, ev_vel = (ep[c].to_numpy(np.float64) if c in ep.columns else np.full(len(ep), np.nan)
                       for c in ("eval_return", "eval_velocity"))
     ev_ok = np.isfinite(ev_ret)
@@ -240,6 +280,8 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
         "sac_updates_after_detection": [_work_after(ep, t_end, ev_step, d[1], "n_sac_updates") for d in detections],
         "rollouts_after_detection": [_work_after(ep, t_end, ev_step, d[1], "n_rollouts") for d in detections],
         "new_at_detection": [float(was_new[d[1]]) if d[1] >= 0 else math.nan for d in detections],
+        "right_context": right,
+        "handled_right": float(np.mean(prompt)) if prompt else math.nan,
         "n_switches": int(is_switch.sum()),
         "false_alarms": int(np.sum(kinds == "false_alarm")),
         "drift_switches": int(np.sum(kinds == "drift")),
@@ -324,7 +366,7 @@ def summary_from(res: Results, k: int = K_PRE, n_post: int = N_POST, window: int
         per_alg[alg] = agg
         per_seed[alg] = {str(s): runs[s] for s in seeds}
     rules = {name: text.format(k=k, n_post=n_post, lost=1 - RECOVER_SHARE, n_final=N_FINAL, window=window,
-                               after=AFTER_DETECTION)
+                               after=AFTER_DETECTION, prompt=PROMPT_STEPS)
              for name, text in DEFINITIONS.items()}
     return _finite_or_none({
         "name": exp.get("name"), "preset": exp.get("preset"), "steps": exp.get("steps"),
@@ -399,18 +441,21 @@ def markdown(summary: Mapping[str, Any]) -> str:
                                  format_stat(s["eval_velocity_before_change"][j], s["n_seeds"], 2)])
     na = "n/a (no detector)"
     if chg:
-        per_change("Detection delay at each change", ["delay (steps)", "new at detection",
+        per_change("Detection delay at each change", ["delay (steps)", "new at detection", "right context",
                                                       f"SAC updates, rollouts in {AFTER_DETECTION} steps after"],
                    lambda s, j: [format_stat(s["detection_delay"][j], s["n_seeds"], 0, "not detected"),
                                  format_stat(s["new_at_detection"][j], s["n_seeds"], 2),
+                                 format_stat(s["right_context"][j], s["n_seeds"], 2),
                                  format_stat(s["sac_updates_after_detection"][j], s["n_seeds"], 0) + ", "
                                  + format_stat(s["rollouts_after_detection"][j], s["n_seeds"], 0)]
-                   if s["has_detector"] else [na, na, na])
+                   if s["has_detector"] else [na] * 4)
     per_alg("Detection: false alarms and contexts created",
-            ["false alarms", "drift switches", "full refusals", "contexts created / true distinct"],
-            lambda s: ([format_stat(s[key], s["n_seeds"])
-                        for key in ("false_alarms", "drift_switches", "full_refusals")]
-                       if s["has_detector"] else [na] * 3) +
+            ["false alarms", "drift switches", "full refusals", f"handled right (≤ {PROMPT_STEPS} steps)",
+             "contexts created / true distinct"],
+            lambda s: ([format_stat(s[key], s["n_seeds"], digits)
+                        for key, digits in (("false_alarms", 1), ("drift_switches", 1), ("full_refusals", 1),
+                                            ("handled_right", 2))]
+                       if s["has_detector"] else [na] * 4) +
             [f"{format_stat(s['contexts_created'], s['n_seeds'])} / {summary['true_distinct_contexts']}"])
     if any("loglik_slope" in s for s in algs.values()):
         per_alg("Rollout-model log-likelihood during the drift (Figure 4)", ["slope per 1000 steps"],
