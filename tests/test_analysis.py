@@ -107,8 +107,8 @@ def test_every_output_is_written_with_its_keys(written):
             "definitions", "parameters"} <= set(s)
     assert list(s["algorithms"]) == ["game_mbcd", "pal"]
     keys = {"n_seeds", "has_detector", "mean_return_per_context", "pre_change_level", "drop",
-            "recovery_steps", "final_return", "auc", "detection_delay", "new_at_detection", "right_context",
-            "handled_right",
+            "recovery_steps", "final_return", "auc", "detection_delay", "new_at_detection", "handled_right",
+            "handled_right_share",
             "false_alarms", "drift_switches", "full_refusals", "contexts_created", "loglik_slope"}
     for a in s["algorithms"].values():
         assert keys <= set(a)
@@ -188,7 +188,7 @@ def test_right_context_on_first_visits_and_revisits(written):
     s = json.loads((d / "summary.json").read_text())
     for seed in SEEDS["game_mbcd"]:  # the abrupt change opens a new context 150 + 10 seed steps late
         got = s["per_seed"]["game_mbcd"][str(seed)]
-        assert got["right_context"] == [1.0, None, None] and got["handled_right"] == 1.0
+        assert got["handled_right"] == [1.0, None, None] and got["handled_right_share"] == 1.0
     # truth ids A B A C B A; one case per change, by hand
     cycle = analysis.true_contexts({"contexts": [
         dict(type="stationary", duration=1000, start=1000 * i, truth_id=t) for i, t in enumerate((0, 1, 0, 2, 1, 0))]})
@@ -201,8 +201,11 @@ def test_right_context_on_first_visits_and_revisits(written):
     ep = pd.DataFrame({"t_end": np.arange(100, 6001, 100), "return": 0.0, "n_contexts": 3})
     got = analysis.run_metrics(ep, ev, cycle, window=500)
     np.testing.assert_allclose(got["detection_delay"], [100, 300, 50, 50, np.nan])
-    assert got["right_context"] == [1.0, 1.0, 0.0, 0.0, 0.0]
-    assert got["handled_right"] == pytest.approx(1 / 5)
+    assert got["handled_right"] == [1.0, 0.0, 0.0, 0.0, 0.0]
+    assert got["handled_right_share"] == pytest.approx(1 / 5)
+    right = [analysis.right_context(c, i, ev["target"].to_numpy(), ev["was_new"].to_numpy(), {0: 0, 1: 1, 2: 1}, cycle)
+             for c, i in zip(analysis.change_points(cycle), (0, 1, 2, 3, -1))]
+    assert right == [1.0, 1.0, 0.0, 0.0, 0.0]  # the recall after 300 steps is right, but late
     assert analysis.slot_truths(ev["step"].to_numpy(), ev["target"].to_numpy(), ev["was_new"].to_numpy(),
                                 cycle) == {0: 0, 1: 1, 2: 1}
 

@@ -67,13 +67,11 @@ DEFINITIONS = {
                        "'not detected' if none (for a drift a missing switch is what following "
                        "the drift means). 'new at detection': share of seeds whose detecting "
                        "switch created a context (a recall of a recurring context should not).",
-    "right context": "per abrupt change, whether its detecting switch went where it should: a "
-                     "new context on the first visit of the post-change truth id, on a revisit "
-                     "the detected context created while that truth id held (context 0: the "
-                     "first true context's) and no new one; 0 if not detected; other changes: "
-                     "undefined.",
-    "handled right": "share of the run's abrupt changes detected with the right context at most "
-                     "{prompt} steps after the change.",
+    "handled right": "per abrupt change, 1 if it is detected at most {prompt} steps after it by a "
+                     "switch to the right context, else 0 (other changes: undefined); right: a new "
+                     "context on the first visit of the post-change truth id, on a revisit the "
+                     "detected context created while that truth id held (context 0: the first true "
+                     "context's). Per run, 'share': its mean over the run's abrupt changes.",
     "false alarms": "switches not attributable to a true change: a switch is attributed to a "
                     "change when it is that change's detecting switch or falls less than window = "
                     "{window} steps after the latest change at or before it; otherwise, inside "
@@ -258,8 +256,9 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
     detections = [detection_delay(ev_step, ev_target, is_switch, c["step"], c["post_end"]) for c in changes]
     kinds = classify_switches(ev_step, changes, contexts, window, [d[1] for d in detections])[is_switch]
     slots = slot_truths(ev_step, ev_target, was_new, contexts)
-    right = [right_context(c, d[1], ev_target, was_new, slots, contexts) for c, d in zip(changes, detections)]
-    prompt = [r * (d[0] <= PROMPT_STEPS) for r, d, c in zip(right, detections, changes) if c["kind"] == "abrupt"]
+    handled = [right_context(c, d[1], ev_target, was_new, slots, contexts) * (d[0] <= PROMPT_STEPS)
+               for c, d in zip(changes, detections)]
+    abrupt = [h for h, c in zip(handled, changes) if c["kind"] == "abrupt"]
     ev_ret, ev_vel = (ep[c].to_numpy(np.float64) if c in ep.columns else np.full(len(ep), np.nan)
                       for c in ("eval_return", "eval_velocity"))
     ev_ok = np.isfinite(ev_ret)
@@ -280,8 +279,8 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
         "sac_updates_after_detection": [_work_after(ep, t_end, ev_step, d[1], "n_sac_updates") for d in detections],
         "rollouts_after_detection": [_work_after(ep, t_end, ev_step, d[1], "n_rollouts") for d in detections],
         "new_at_detection": [float(was_new[d[1]]) if d[1] >= 0 else math.nan for d in detections],
-        "right_context": right,
-        "handled_right": float(np.mean(prompt)) if prompt else math.nan,
+        "handled_right": handled,
+        "handled_right_share": float(np.mean(abrupt)) if abrupt else math.nan,
         "n_switches": int(is_switch.sum()),
         "false_alarms": int(np.sum(kinds == "false_alarm")),
         "drift_switches": int(np.sum(kinds == "drift")),
@@ -441,20 +440,21 @@ def markdown(summary: Mapping[str, Any]) -> str:
                                  format_stat(s["eval_velocity_before_change"][j], s["n_seeds"], 2)])
     na = "n/a (no detector)"
     if chg:
-        per_change("Detection delay at each change", ["delay (steps)", "new at detection", "right context",
+        per_change("Detection delay at each change", ["delay (steps)", "new at detection",
+                                                      f"handled right (≤ {PROMPT_STEPS} steps)",
                                                       f"SAC updates, rollouts in {AFTER_DETECTION} steps after"],
                    lambda s, j: [format_stat(s["detection_delay"][j], s["n_seeds"], 0, "not detected"),
                                  format_stat(s["new_at_detection"][j], s["n_seeds"], 2),
-                                 format_stat(s["right_context"][j], s["n_seeds"], 2),
+                                 format_stat(s["handled_right"][j], s["n_seeds"], 2),
                                  format_stat(s["sac_updates_after_detection"][j], s["n_seeds"], 0) + ", "
                                  + format_stat(s["rollouts_after_detection"][j], s["n_seeds"], 0)]
                    if s["has_detector"] else [na] * 4)
     per_alg("Detection: false alarms and contexts created",
-            ["false alarms", "drift switches", "full refusals", f"handled right (≤ {PROMPT_STEPS} steps)",
+            ["false alarms", "drift switches", "full refusals", "abrupt changes handled right",
              "contexts created / true distinct"],
             lambda s: ([format_stat(s[key], s["n_seeds"], digits)
                         for key, digits in (("false_alarms", 1), ("drift_switches", 1), ("full_refusals", 1),
-                                            ("handled_right", 2))]
+                                            ("handled_right_share", 2))]
                        if s["has_detector"] else [na] * 4) +
             [f"{format_stat(s['contexts_created'], s['n_seeds'])} / {summary['true_distinct_contexts']}"])
     if any("loglik_slope" in s for s in algs.values()):
