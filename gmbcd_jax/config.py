@@ -223,8 +223,9 @@ PRESET_DEFAULTS: dict[str, dict] = {
               # Its small models spread more (median 0.62) and are less sure than the public
               # code's, whose gate (0.5) and floor (1e-8) then detect nothing. The order-keeping
               # clip with a reference value on "new" and shared_block as in the recall test; the
-              # replay ranks variants with fewer false alarms first, and one of them, run in the
-              # closed loop, detected more but learned no better (docs/RESULTS.md, "Detection").
+              # replay ranks variants with fewer false alarms first, and two of them, run in the
+              # closed loop, learned no better, one detecting more, one less (docs/RESULTS.md,
+              # "Detection").
               "cusum": {"dataset_capacity": 60000, "k_max": 4, "disagreement_gate": 1.0,
                         "density_floor": 1e-30, "llr_clip": 10.0, "new_cost": 3.0,
                         "shared_block": 2.0}},
