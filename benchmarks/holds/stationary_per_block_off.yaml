@@ -1,0 +1,9 @@
+# stationary at 30K (3 seeds), game_mbcd, the detector the three-family quick replay ranks first among the per-block ones (issue 32; rank 13): per_block, calibration off, a reference value of 5 on "new" and 2 on the known hypotheses, clip 10, shared_block 1; against docs/RESULTS.md's stationary table (the preset's detector).
+name: stationary_per_block_off
+scenario: stationary
+algorithms: [game_mbcd]
+seeds: 3
+steps: 30000
+overrides:
+  quick:
+    cusum: {new_shift: per_block, calibration: "off", new_cost: 5.0, recall_cost: 2.0, llr_clip: 10.0, shared_block: 1.0}
