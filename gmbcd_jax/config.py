@@ -222,13 +222,13 @@ PRESET_DEFAULTS: dict[str, dict] = {
               "schedule": {"d_sub_size": 2048, "sim_capacity": 100000, "random_steps": 5000},
               # Its small models spread more (median 0.62) and are less sure than the public
               # code's, whose gate (0.5) and floor (1e-8) then detect nothing. The order-keeping
-              # clip, reference values of 5 nats on "new" and 2 on the known hypotheses, and
-              # shared_block 1: the detector benchmark's first per-block variant (no false alarm
-              # on its 24 replayed runs), which in the closed loop raised none on 7 runs and
-              # learned as well as the recall test's detector (docs/RESULTS.md, "Detection").
+              # clip with a reference value on "new" and shared_block as in the recall test; the
+              # replay ranks variants with fewer false alarms first; three of them, run in the
+              # closed loop, learned no better or cost mbcd a detection (docs/RESULTS.md,
+              # "Detection").
               "cusum": {"dataset_capacity": 60000, "k_max": 4, "disagreement_gate": 1.0,
-                        "density_floor": 1e-30, "llr_clip": 10.0, "new_cost": 5.0,
-                        "recall_cost": 2.0, "shared_block": 1.0}},
+                        "density_floor": 1e-30, "llr_clip": 10.0, "new_cost": 3.0,
+                        "shared_block": 2.0}},
     # Test-sized: seconds per few thousand steps. MuJoCo's C engine steps the physics: the same
     # model, compiled in a third of MJX's time on a CPU (tests that check MJX set env.physics).
     "tiny": {"env": {"episode_length": 100, "physics": "mujoco_c"},
