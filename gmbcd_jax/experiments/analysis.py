@@ -258,7 +258,7 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
     slots = slot_truths(ev_step, ev_target, was_new, contexts)
     handled = [right_context(c, d[1], ev_target, was_new, slots, contexts) * (d[0] <= PROMPT_STEPS)
                for c, d in zip(changes, detections)]
-    abrupt = [h for h, c in zip(handled, changes) if c["kind"] == "abrupt"]
+    scored = [h for h in handled if not math.isnan(h)]  # the changes right_context scores
     ev_ret, ev_vel = (ep[c].to_numpy(np.float64) if c in ep.columns else np.full(len(ep), np.nan)
                       for c in ("eval_return", "eval_velocity"))
     ev_ok = np.isfinite(ev_ret)
@@ -280,7 +280,7 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
         "rollouts_after_detection": [_work_after(ep, t_end, ev_step, d[1], "n_rollouts") for d in detections],
         "new_at_detection": [float(was_new[d[1]]) if d[1] >= 0 else math.nan for d in detections],
         "handled_right": handled,
-        "handled_right_share": float(np.mean(abrupt)) if abrupt else math.nan,
+        "handled_right_share": float(np.mean(scored)) if scored else math.nan,
         "n_switches": int(is_switch.sum()),
         "false_alarms": int(np.sum(kinds == "false_alarm")),
         "drift_switches": int(np.sum(kinds == "drift")),
