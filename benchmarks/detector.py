@@ -13,6 +13,9 @@ slot; at each of its alarms it scores the alarm and then takes the true context'
 the oracle holds), so every alarm is judged on the models a perfectly segmented run has: the
 first alarm in a true context after its change is that change's detection (delay; a first visit
 should open a new context, a revisit recall the context's slot), any other alarm is a false one.
+Per kind of change it tables how many each variant handles right within 200 steps, and how many
+any variant could: those whose right hypothesis's statistic, from 0 at the change, crosses h
+within 200 steps (the grid's ceiling on the recorded models).
 Until a variant's first alarm its statistic is exactly the closed-loop detector's on the run the
 evidence came from (tests/test_detector_benchmark.py checks it); after that it is an open-loop
 estimate: in a real run a detection moves data and models. An oracle recording is a closed-loop
@@ -24,6 +27,7 @@ in the loop to confirm (make experiment).
     python -m benchmarks.detector record --preset quick --seeds 8 --out runs/detector
     python -m benchmarks.detector record --preset quick --families cycle --out runs/detector  # adds, or replaces cycle's runs
     python -m benchmarks.detector replay --out runs/detector --top 10  # best variants first, then the default; detector.json
+    python -m benchmarks.detector replay --out runs/detector --ranks 1,13  # the variants of these ranks
     python -m benchmarks.detector record --preset tiny --families recall --seeds 16 --out runs/recall
 """
 from __future__ import annotations
@@ -147,18 +151,23 @@ def variant_params(base: CusumConfig, variant: dict):
     return cfg.params()
 
 
+def _statistics(W, x: dict, z, params, obs_dim: int):
+    """One step of the trainer's CUSUM statistic on a trace step x with live slot z."""
+    mode = params.calibration
+    ev = Evidence(loglik=x["loglik"][:, mode], logvar=x["logvar"][:, mode], var=x["var"][:, mode],
+                  obs_dim=obs_dim)
+    known, new = hypothesis_log_likelihoods(ev, x["gap"][z, mode], z, params)
+    gate = cusum_gate(x["steps"][z], x["disagreement"][z], params)
+    return cusum_statistics(W, known, new, x["active"], z, gate, params)
+
+
 def _replay_one(trace: dict, params, obs_dim: int):
     """Alarms of one variant on one run's trace: per step (alarm, target, live slot)."""
     k_max = trace["active"].shape[-1]
 
     def step(carry, x):
         W, z = carry
-        mode = params.calibration
-        ev = Evidence(loglik=x["loglik"][:, mode], logvar=x["logvar"][:, mode], var=x["var"][:, mode],
-                      obs_dim=obs_dim)
-        known, new = hypothesis_log_likelihoods(ev, x["gap"][z, mode], z, params)
-        gate = cusum_gate(x["steps"][z], x["disagreement"][z], params)
-        W = cusum_statistics(W, known, new, x["active"], z, gate, params)
+        W = _statistics(W, x, z, params, obs_dim)
         W, alarm, target = cusum_decide(W, z, params.h)
         return (W, jnp.where(alarm, x["next_z"], z)), (alarm, target, z)
 
@@ -170,6 +179,54 @@ def _replay_one(trace: dict, params, obs_dim: int):
 def replay_runs(traces: dict, params, obs_dim: int):
     """traces [R, T, ...], params [V] -> (alarm, target, live slot), each [V, R, T]."""
     return jax.vmap(lambda p: jax.vmap(lambda t: _replay_one(t, p, obs_dim))(traces))(params)
+
+
+def change_windows(traces: list[dict]) -> tuple[dict, np.ndarray, np.ndarray, list]:
+    """Every true change's first PROMPT_STEPS + 1 trace steps (windows [N, PROMPT_STEPS + 1, ...]),
+    the slot live before it, the hypothesis that handles it right (a revisit's slot, else
+    K_max = "new") and (run, change) per window; a window past a trace's end repeats its last step."""
+    rows, live, right, where = {k: [] for k in TRACE_FIELDS}, [], [], []
+    for r, t in enumerate(traces):
+        truth, T, k_max = t["truth"], len(t["truth"]), t["active"].shape[-1]
+        seen = {int(truth[0])}
+        for i, c in enumerate(np.flatnonzero(truth[1:] != truth[:-1]) + 1):
+            idx = np.minimum(c + np.arange(PROMPT_STEPS + 1), T - 1)
+            for k in TRACE_FIELDS:
+                rows[k].append(t[k][idx])
+            live.append(int(t["z"][c]))
+            right.append(int(t["z"][min(c + 1, T - 1)]) if int(truth[c]) in seen else k_max)
+            seen.add(int(truth[c]))
+            where.append((r, i))
+    return {k: np.stack(v) for k, v in rows.items()}, np.array(live), np.array(right), where
+
+
+@functools.partial(jax.jit, static_argnums=4)
+def evidence_within(windows: dict, live, right, params, obs_dim: int):
+    """windows [N, S, ...], params [V] -> [V, N]: the largest W of the hypothesis that handles the
+    change right, from 0 at the change, over its window, the live slot kept and no switch made."""
+    def one(w, z, k, p):
+        return jax.lax.scan(lambda W, x: (lambda W: (W, W[k]))(_statistics(W, x, z, p, obs_dim)),
+                            jnp.zeros(w["active"].shape[-1] + 1), w)[1].max()
+    return jax.vmap(lambda p: jax.vmap(lambda w, z, k: one(w, z, k, p))(windows, live, right))(params)
+
+
+def context_label(values) -> str:
+    """A context's name from its (leg_factor, target_velocity, wind): what differs from healthy."""
+    parts = [fmt.format(v) for name, v, fmt in zip(schedules.PARAM_NAMES, np.asarray(values, float),
+                                                   ("leg {:g}", "{:g} m/s", "wind {:g} N"))
+             if v != schedules.DEFAULT_VALUES[name]]
+    return ", ".join(parts) or "healthy"
+
+
+def change_kinds(scn: schedules.Scenario, truth: np.ndarray) -> list[tuple[int, str, bool]]:
+    """Per true change of a run's truth trace: (step, "<context>, first visit|revisit", revisit)."""
+    values, seen, out = np.asarray(scn.values), {int(truth[0])}, []
+    for c in np.flatnonzero(truth[1:] != truth[:-1]) + 1:
+        revisit = int(truth[c]) in seen
+        seen.add(int(truth[c]))
+        label = context_label(values[int(schedules.context_at(scn, int(c)))])
+        out.append((int(c), f"{label}, {'revisit' if revisit else 'first visit'}", revisit))
+    return out
 
 
 def score(alarm: np.ndarray, target: np.ndarray, truth: np.ndarray, z_oracle: np.ndarray,
@@ -246,10 +303,19 @@ def replay(out: str, grid: dict | None = None, log=print) -> dict:
     alarm, target, _ = (np.asarray(x) for x in replay_runs(stacked, params, obs_dim))
     log(f"[detector] {len(variants)} variants x {len(runs)} runs replayed in {time.perf_counter() - t0:.1f} s")
     k_max = stacked["active"].shape[-1]
+    windows, live, right, where = change_windows(traces)
+    reach = np.asarray(evidence_within({k: jnp.asarray(v) for k, v in windows.items()}, jnp.asarray(live),
+                                       jnp.asarray(right), params, obs_dim)) > base.h
+    kinds = {r: change_kinds(scenario(f, s, meta["steps"]), traces[r]["truth"]) for r, (f, s) in enumerate(runs)}
+    changes = [dict(zip(("step", "kind", "revisit"), kinds[r][i]), run=list(runs[r]),
+                    evidence_any=bool(reach[:, n].any())) for n, (r, i) in enumerate(where)]
     rows = []
     for v, variant in enumerate(variants):
-        per_run = [score(alarm[v, r], target[v, r], traces[r]["truth"], traces[r]["z"], k_max)
+        per_run = [{"run": list(runs[r]),
+                    **score(alarm[v, r], target[v, r], traces[r]["truth"], traces[r]["z"], k_max)}
                    for r in range(len(runs))]
+        for n, (r, i) in enumerate(where):
+            per_run[r]["changes"][i].update(kind=kinds[r][i][1], evidence=bool(reach[v, n]))
         for family in dict.fromkeys(f for f, _ in runs):
             mine = [p for p, (f, _) in zip(per_run, runs) if f == family]
             rows.append({"variant": variant, "family": family, **summarize(mine, meta["steps"]),
@@ -257,7 +323,7 @@ def replay(out: str, grid: dict | None = None, log=print) -> dict:
     result = {"meta": {k: meta[k] for k in ("algorithm", "preset", "steps", "runs", "device")},
               "default": default,
               "base": {k: getattr(base, k) for k in ("h", "delta", "min_steps", "disagreement_gate",
-                                                     "density_floor")}, "rows": rows}
+                                                     "density_floor")}, "changes": changes, "rows": rows}
     with open(os.path.join(out, "detector.json"), "w") as f:
         json.dump(result, f, indent=1)
     return result
@@ -299,6 +365,27 @@ def table(result: dict, variants=None) -> str:
     return "\n".join(lines)
 
 
+def per_change_table(result: dict, variants) -> str:
+    """Markdown: per kind of change (over every recorded family), how many each variant handles
+    right within 200 steps, and how many any variant's right hypothesis has the evidence for
+    (its W, from 0 at the change, crosses h within 200 steps: the grid's ceiling on these models)."""
+    kinds = list(dict.fromkeys(c["kind"] for c in sorted(result["changes"], key=lambda c: c["revisit"])))
+    right = []
+    for v in variants:
+        done = {k: 0 for k in kinds}
+        for c in (c for r in result["rows"] if r["variant"] == v for run in r["per_run"] for c in run["changes"]):
+            done[c["kind"]] += bool(c["right"] and _in_time(c))
+        right.append(done)
+    name = lambda v: ", ".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v.values())
+    head = "| change into | " + " | ".join(name(v) for v in variants) + " | evidence ≤ 200, any variant |"
+    lines = [head, "|---" * (head.count("|") - 1) + "|"]
+    for k in kinds:
+        n = sum(c["kind"] == k for c in result["changes"])
+        ev = sum(c["evidence_any"] for c in result["changes"] if c["kind"] == k)
+        lines.append(f"| {k} | " + " | ".join(f"{d[k]} of {n}" for d in right) + f" | {ev} of {n} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> None:
     from benchmarks.run import set_overrides
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -315,13 +402,23 @@ def main(argv=None) -> None:
     for p in (rec, rep):
         p.add_argument("--out", default=os.path.join("runs", "detector"))
         p.add_argument("--top", type=int, default=10, help="table the best variants and the recorded default")
+        p.add_argument("--ranks", default="", metavar="R,R,...",
+                       help="table the variants of these ranks (1 = best) instead of the --top best")
     a = ap.parse_args(argv)
     if a.cmd == "record":
         record(a.algorithm, a.preset, a.families.split(","), list(range(a.seeds)), a.steps, a.out,
                set_overrides(a.set), a.fresh)
+    ranks = [int(r) for r in a.ranks.split(",") if r.strip().isdigit()]
+    if len(ranks) != len([r for r in a.ranks.split(",") if r]) or any(r < 1 for r in ranks):
+        raise ConfigError("--ranks", a.ranks, "must be ranks (1 = best), comma-separated")
     res = replay(a.out)
-    best = [v["variant"] for v in ranked(res)[:a.top]]
-    print(table(res, best + [res["default"]] * (res["default"] not in best)))
+    order = [v["variant"] for v in ranked(res)]
+    if any(r > len(order) for r in ranks):
+        raise ConfigError("--ranks", a.ranks, f"must be at most {len(order)}, the variants replayed")
+    best = [order[r - 1] for r in ranks] if ranks else order[:a.top]
+    shown = best + [res["default"]] * (res["default"] not in best)
+    print(table(res, shown))
+    print(per_change_table(res, shown))
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ import pytest
 
 from benchmarks import detector
 from gmbcd_jax.config import make_config
+from gmbcd_jax.detection.cusum import CusumConfig
 from gmbcd_jax.envs import schedules
 from gmbcd_jax.trainer.runner import BatchRun
 from gmbcd_jax.validation import ConfigError
@@ -109,3 +110,68 @@ def test_ranked_puts_variants_without_false_alarms_first_then_the_most_changes_h
                        row(2, "stationary", 0, [])]}
     order = [(v["variant"]["c"], v["runs_with_false_alarm"], v["right_within_200"]) for v in detector.ranked(result)]
     assert order == [(2, 0, 0.75), (1, 0, 0.25), (0, 1, 1.0)]
+
+
+def _window_trace(seed: int):
+    """A 700-step trace, 3 slots, healthy -> 3 m/s (at 200, a first visit) -> healthy (at 400, a
+    revisit of slot 0); the oracle switches one step after each change. Random evidence."""
+    rng = np.random.default_rng(seed)
+    T, K, C = 700, 3, len(detector.CALIBRATIONS)
+    truth = np.repeat([0, 1, 0], [200, 200, 300])
+    z = np.repeat([0, 1, 0], [201, 200, 299])
+    disagreement = rng.uniform(0.0, 1.2, (T, K)).astype(np.float32)  # gate 1.0: closed on a sixth
+    return {"loglik": rng.normal(-20.0, 3.0, (T, K, C, 2)).astype(np.float32),
+            "logvar": rng.normal(-30.0, 2.0, (T, K, C, 2)).astype(np.float32),
+            "var": rng.uniform(0.1, 1.0, (T, K, C, 2)).astype(np.float32),
+            "gap": rng.uniform(0.0, 3.0, (T, K, C, K, 2)).astype(np.float32),
+            "disagreement": disagreement, "steps": np.full((T, K), 6000, np.int32),
+            "active": np.arange(K)[None, :] <= z.max(initial=0) * (np.arange(T) > 200)[:, None],
+            "z": z.astype(np.int32), "truth": truth.astype(np.int32)}
+
+
+def test_evidence_within_is_the_cusum_of_the_right_hypothesis_from_each_change():
+    """Against numpy float64: the first visit's "new" (joint shift: -(delta^2 D + sum log var + D
+    log 2 pi) / 2) and the revisit's slot 0 against the live slot, each W = max(0, W + ratio) from 0
+    at the change over PROMPT_STEPS + 1 steps, frozen where the live slot's gate is closed; no
+    cost, clip, shared block or floor; over seeds, and both below and above h."""
+    obs_dim, delta, gate = 17, 2.0, 1.0
+    cfg = CusumConfig(new_shift="joint", density_floor=0.0, min_steps=5000, disagreement_gate=gate, delta=delta)
+    maxima, above = [], []
+    for seed in range(4):
+        trace = _window_trace(seed)
+        windows, live, right, where = detector.change_windows([trace])
+        assert list(live) == [0, 1] and list(right) == [3, 0] and where == [(0, 0), (0, 1)]
+        got = np.asarray(detector.evidence_within({k: jnp.asarray(v) for k, v in windows.items()},
+                                                  jnp.asarray(live), jnp.asarray(right),
+                                                  jax.tree.map(lambda x: x[None], cfg.params()), obs_dim))[0]
+        D = obs_dim + 1
+        for n, c in enumerate((200, 400)):
+            t = c + np.arange(detector.PROMPT_STEPS + 1)
+            ll = trace["loglik"][t, :, 0].astype(np.float64).sum(-1)  # [S, K], calibration off
+            z0 = live[n]
+            if right[n] == 3:
+                lv = trace["logvar"][t, z0, 0].astype(np.float64).sum(-1)
+                ratio = -0.5 * (delta ** 2 * D + lv + D * np.log(2 * np.pi)) - ll[:, z0]
+            else:
+                ratio = ll[:, right[n]] - ll[:, z0]
+            W, best = 0.0, 0.0
+            for r, open_ in zip(ratio, trace["disagreement"][t, z0] < gate):
+                W = max(0.0, W + r) if open_ else W
+                best = max(best, W)
+            np.testing.assert_allclose(got[n], best, rtol=1e-4, atol=1e-3)
+            maxima.append(best)
+    assert min(maxima) < 100.0 < max(maxima)  # the windows fall on both sides of h
+
+
+def test_change_kinds_name_each_change_by_its_context_values_not_its_truth_id():
+    """cycle's wind is truth id 2, the random family's pool puts 3 m/s there: labels come from values."""
+    scn = schedules.builtin("cycle", 60000)
+    truth = np.repeat(np.asarray(scn.truth_id), np.asarray(scn.duration))
+    kinds = detector.change_kinds(scn, truth)
+    assert [k[1] for k in kinds[:4]] == ["leg 0, first visit", "wind -4 N, first visit",
+                                         "3 m/s, first visit", "healthy, revisit"]
+    assert [k[0] for k in kinds] == [7500 * i for i in range(1, 8)] and [k[2] for k in kinds] == [False] * 3 + [True] * 4
+    rnd = detector.scenario("random", 0, 60000)
+    ids, vals = np.asarray(rnd.truth_id), np.asarray(rnd.values)
+    labels = {int(i): detector.context_label(v) for i, v in zip(ids, vals) if int(i) < 4}
+    assert labels == {0: "healthy", 1: "leg 0", 2: "3 m/s", 3: "wind -4 N"}  # seed 0 visits all four
