@@ -181,21 +181,31 @@ def replay_runs(traces: dict, params, obs_dim: int):
     return jax.vmap(lambda p: jax.vmap(lambda t: _replay_one(t, p, obs_dim))(traces))(params)
 
 
+def true_changes(truth: np.ndarray, z_oracle: np.ndarray, k_max: int) -> list[dict]:
+    """A run's true changes in order: step, end (the next change or the trace's end), revisit, and
+    the hypothesis that handles it right (the oracle's slot on a revisit, else k_max = "new")."""
+    t_change = np.flatnonzero(truth[1:] != truth[:-1]) + 1
+    seen, out = {int(truth[0])}, []
+    for c, end in zip(t_change, list(t_change[1:]) + [len(truth)]):
+        revisit = int(truth[c]) in seen
+        seen.add(int(truth[c]))
+        out.append({"step": int(c), "end": int(end), "revisit": revisit,
+                    "right": int(z_oracle[min(c + 1, len(truth) - 1)]) if revisit else k_max})
+    return out
+
+
 def change_windows(traces: list[dict]) -> tuple[dict, np.ndarray, np.ndarray, list]:
     """Every true change's first PROMPT_STEPS + 1 trace steps (windows [N, PROMPT_STEPS + 1, ...]),
-    the slot live before it, the hypothesis that handles it right (a revisit's slot, else
-    K_max = "new") and (run, change) per window; a window past a trace's end repeats its last step."""
+    the slot live before it, the hypothesis that handles it right (true_changes) and (run, change)
+    per window; a window past a trace's end repeats its last step."""
     rows, live, right, where = {k: [] for k in TRACE_FIELDS}, [], [], []
     for r, t in enumerate(traces):
-        truth, T, k_max = t["truth"], len(t["truth"]), t["active"].shape[-1]
-        seen = {int(truth[0])}
-        for i, c in enumerate(np.flatnonzero(truth[1:] != truth[:-1]) + 1):
-            idx = np.minimum(c + np.arange(PROMPT_STEPS + 1), T - 1)
+        for i, ch in enumerate(true_changes(t["truth"], t["z"], t["active"].shape[-1])):
+            idx = np.minimum(ch["step"] + np.arange(PROMPT_STEPS + 1), len(t["truth"]) - 1)
             for k in TRACE_FIELDS:
                 rows[k].append(t[k][idx])
-            live.append(int(t["z"][c]))
-            right.append(int(t["z"][min(c + 1, T - 1)]) if int(truth[c]) in seen else k_max)
-            seen.add(int(truth[c]))
+            live.append(int(t["z"][ch["step"]]))
+            right.append(ch["right"])
             where.append((r, i))
     return {k: np.stack(v) for k, v in rows.items()}, np.array(live), np.array(right), where
 
@@ -205,8 +215,10 @@ def evidence_within(windows: dict, live, right, params, obs_dim: int):
     """windows [N, S, ...], params [V] -> [V, N]: the largest W of the hypothesis that handles the
     change right, from 0 at the change, over its window, the live slot kept and no switch made."""
     def one(w, z, k, p):
-        return jax.lax.scan(lambda W, x: (lambda W: (W, W[k]))(_statistics(W, x, z, p, obs_dim)),
-                            jnp.zeros(w["active"].shape[-1] + 1), w)[1].max()
+        def step(W, x):
+            W = _statistics(W, x, z, p, obs_dim)
+            return W, W[k]
+        return jax.lax.scan(step, jnp.zeros(w["active"].shape[-1] + 1), w)[1].max()
     return jax.vmap(lambda p: jax.vmap(lambda w, z, k: one(w, z, k, p))(windows, live, right))(params)
 
 
@@ -218,34 +230,27 @@ def context_label(values) -> str:
     return ", ".join(parts) or "healthy"
 
 
-def change_kinds(scn: schedules.Scenario, truth: np.ndarray) -> list[tuple[int, str, bool]]:
-    """Per true change of a run's truth trace: (step, "<context>, first visit|revisit", revisit)."""
-    values, seen, out = np.asarray(scn.values), {int(truth[0])}, []
-    for c in np.flatnonzero(truth[1:] != truth[:-1]) + 1:
-        revisit = int(truth[c]) in seen
-        seen.add(int(truth[c]))
-        label = context_label(values[int(schedules.context_at(scn, int(c)))])
-        out.append((int(c), f"{label}, {'revisit' if revisit else 'first visit'}", revisit))
-    return out
+def change_kinds(scn: schedules.Scenario, trace: dict) -> list[tuple[int, str, bool]]:
+    """Per true change of a run's trace: (step, "<context>, first visit|revisit", revisit)."""
+    values = np.asarray(scn.values)
+    return [(ch["step"], f"{context_label(values[int(schedules.context_at(scn, ch['step']))])}, "
+                         f"{'revisit' if ch['revisit'] else 'first visit'}", ch["revisit"])
+            for ch in true_changes(trace["truth"], trace["z"], trace["active"].shape[-1])]
 
 
 def score(alarm: np.ndarray, target: np.ndarray, truth: np.ndarray, z_oracle: np.ndarray,
           k_max: int) -> dict:
     """One run's alarms against its true change points: per change (step, delay or None, revisit,
     right: opened new on a first visit / recalled the truth's slot on a revisit), false alarms."""
-    t_change = np.flatnonzero(truth[1:] != truth[:-1]) + 1
-    bounds = list(t_change) + [len(truth)]
     alarms = np.flatnonzero(alarm)
-    seen, changes, detecting = {int(truth[0])}, [], set()
-    for c, end in zip(t_change, bounds[1:]):
-        revisit = int(truth[c]) in seen
-        seen.add(int(truth[c]))
-        hit = alarms[(alarms >= c) & (alarms < end)]
-        want = int(z_oracle[min(c + 1, len(truth) - 1)]) if revisit else k_max
+    changes, detecting = [], set()
+    for ch in true_changes(truth, z_oracle, k_max):
+        c = ch["step"]
+        hit = alarms[(alarms >= c) & (alarms < ch["end"])]
         if hit.size:
             detecting.add(int(hit[0]))
-        changes.append({"step": int(c), "delay": int(hit[0] - c) if hit.size else None, "revisit": revisit,
-                        "right": bool(hit.size and int(target[hit[0]]) == want)})
+        changes.append({"step": c, "delay": int(hit[0] - c) if hit.size else None, "revisit": ch["revisit"],
+                        "right": bool(hit.size and int(target[hit[0]]) == ch["right"])})
     false = [int(a) for a in alarms if int(a) not in detecting]
     return {"changes": changes, "false_alarms": len(false), "false_alarm_steps": false[:20]}
 
@@ -306,7 +311,7 @@ def replay(out: str, grid: dict | None = None, log=print) -> dict:
     windows, live, right, where = change_windows(traces)
     reach = np.asarray(evidence_within({k: jnp.asarray(v) for k, v in windows.items()}, jnp.asarray(live),
                                        jnp.asarray(right), params, obs_dim)) > base.h
-    kinds = {r: change_kinds(scenario(f, s, meta["steps"]), traces[r]["truth"]) for r, (f, s) in enumerate(runs)}
+    kinds = {r: change_kinds(scenario(f, s, meta["steps"]), traces[r]) for r, (f, s) in enumerate(runs)}
     changes = [dict(zip(("step", "kind", "revisit"), kinds[r][i]), run=list(runs[r]),
                     evidence_any=bool(reach[:, n].any())) for n, (r, i) in enumerate(where)]
     rows = []

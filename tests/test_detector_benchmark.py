@@ -167,7 +167,7 @@ def test_change_kinds_name_each_change_by_its_context_values_not_its_truth_id():
     """cycle's wind is truth id 2, the random family's pool puts 3 m/s there: labels come from values."""
     scn = schedules.builtin("cycle", 60000)
     truth = np.repeat(np.asarray(scn.truth_id), np.asarray(scn.duration))
-    kinds = detector.change_kinds(scn, truth)
+    kinds = detector.change_kinds(scn, {"truth": truth, "z": truth, "active": np.ones((len(truth), 4), bool)})
     assert [k[1] for k in kinds[:4]] == ["leg 0, first visit", "wind -4 N, first visit",
                                          "3 m/s, first visit", "healthy, revisit"]
     assert [k[0] for k in kinds] == [7500 * i for i in range(1, 8)] and [k[2] for k in kinds] == [False] * 3 + [True] * 4
