@@ -28,6 +28,7 @@ in the loop to confirm (make experiment).
     python -m benchmarks.detector record --preset quick --families cycle --out runs/detector  # adds, or replaces cycle's runs
     python -m benchmarks.detector replay --out runs/detector --top 10  # best variants first, then the default; detector.json
     python -m benchmarks.detector replay --out runs/detector --ranks 1,13  # the variants of these ranks
+    python -m benchmarks.detector replay --out runs/detector --vary disagreement_gate=1,1.5,2  # another grid
     python -m benchmarks.detector record --preset tiny --families recall --seeds 16 --out runs/recall
 """
 from __future__ import annotations
@@ -288,9 +289,29 @@ GRID = {"new_shift": ("joint", "per_block"), "calibration": CALIBRATIONS, "new_c
         "recall_cost": (0.0, 2.0, 5.0), "llr_clip": (0.0, 10.0), "shared_block": (0.0, 1.0, 2.0)}
 
 
-def replay(out: str, grid: dict | None = None, log=print) -> dict:
+# cusum fields a replay may vary: the traced ones (CusumParams)
+VARIABLE = ("new_shift", "calibration", "new_cost", "recall_cost", "llr_clip", "shared_block", "h", "delta",
+            "min_steps", "disagreement_gate", "density_floor")
+
+
+def grid_with(vary) -> dict:
+    """GRID with FIELD=V1,V2,... items (--vary) replacing or adding axes; an error names the field."""
+    grid = dict(GRID)
+    for item in vary:
+        field, sep, values = item.partition("=")
+        if not sep or field not in VARIABLE or not values:
+            raise ConfigError("--vary", item, f"want FIELD=V1,V2,... with FIELD one of {', '.join(VARIABLE)}")
+        kind = type(getattr(CusumConfig(), field))
+        try:
+            grid[field] = tuple(kind(v) for v in values.split(","))
+        except ValueError:
+            raise ConfigError(f"--vary {field}", values, f"must be {kind.__name__} values, comma-separated") from None
+    return grid
+
+
+def replay(out: str, grid: dict | None = None, log=print, name: str = "detector.json") -> dict:
     """Every variant of the grid (the product of its values over the recorded preset's cusum
-    settings) and the recorded default on every recorded run; writes out/detector.json and returns it."""
+    settings) and the recorded default on every recorded run; writes out/<name> and returns it."""
     with open(os.path.join(out, "meta.json")) as f:
         meta = json.load(f)
     base = CusumConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in meta["config"]["cusum"].items()
@@ -310,7 +331,7 @@ def replay(out: str, grid: dict | None = None, log=print) -> dict:
     k_max = stacked["active"].shape[-1]
     windows, live, right, where = change_windows(traces)
     reach = np.asarray(evidence_within({k: jnp.asarray(v) for k, v in windows.items()}, jnp.asarray(live),
-                                       jnp.asarray(right), params, obs_dim)) > base.h
+                                       jnp.asarray(right), params, obs_dim)) > np.asarray(params.h)[:, None]
     kinds = {r: change_kinds(scenario(f, s, meta["steps"]), traces[r]) for r, (f, s) in enumerate(runs)}
     changes = [dict(zip(("step", "kind", "revisit"), kinds[r][i]), run=list(runs[r]),
                     evidence_any=bool(reach[:, n].any())) for n, (r, i) in enumerate(where)]
@@ -329,7 +350,7 @@ def replay(out: str, grid: dict | None = None, log=print) -> dict:
               "default": default,
               "base": {k: getattr(base, k) for k in ("h", "delta", "min_steps", "disagreement_gate",
                                                      "density_floor")}, "changes": changes, "rows": rows}
-    with open(os.path.join(out, "detector.json"), "w") as f:
+    with open(os.path.join(out, name), "w") as f:
         json.dump(result, f, indent=1)
     return result
 
@@ -409,6 +430,9 @@ def main(argv=None) -> None:
         p.add_argument("--top", type=int, default=10, help="table the best variants and the recorded default")
         p.add_argument("--ranks", default="", metavar="R,R,...",
                        help="table the variants of these ranks (1 = best) instead of the --top best")
+    rep.add_argument("--vary", action="append", default=[], metavar="FIELD=V1,V2,...",
+                     help=f"replace or add a grid axis (any of {', '.join(VARIABLE)}); "
+                          "writes detector_vary.json")
     a = ap.parse_args(argv)
     if a.cmd == "record":
         record(a.algorithm, a.preset, a.families.split(","), list(range(a.seeds)), a.steps, a.out,
@@ -416,7 +440,9 @@ def main(argv=None) -> None:
     ranks = [int(r) for r in a.ranks.split(",") if r.strip().isdigit()]
     if len(ranks) != len([r for r in a.ranks.split(",") if r]) or any(r < 1 for r in ranks):
         raise ConfigError("--ranks", a.ranks, "must be ranks (1 = best), comma-separated")
-    res = replay(a.out)
+    vary = getattr(a, "vary", [])
+    grid = grid_with(vary)
+    res = replay(a.out, grid, name="detector_vary.json" if vary else "detector.json")
     order = [v["variant"] for v in ranked(res)]
     if any(r > len(order) for r in ranks):
         raise ConfigError("--ranks", a.ranks, f"must be at most {len(order)}, the variants replayed")

@@ -175,3 +175,17 @@ def test_change_kinds_name_each_change_by_its_context_values_not_its_truth_id():
     ids, vals = np.asarray(rnd.truth_id), np.asarray(rnd.values)
     labels = {int(i): detector.context_label(v) for i, v in zip(ids, vals) if int(i) < 4}
     assert labels == {0: "healthy", 1: "leg 0", 2: "3 m/s", 3: "wind -4 N"}  # seed 0 visits all four
+
+
+def test_vary_replaces_or_adds_grid_axes_and_names_the_field_of_bad_input():
+    grid = detector.grid_with(["disagreement_gate=1,1.5", "new_cost=5", "calibration=off,full", "min_steps=900"])
+    assert grid["disagreement_gate"] == (1.0, 1.5) and grid["new_cost"] == (5.0,) and grid["min_steps"] == (900,)
+    assert grid["calibration"] == ("off", "full") and grid["shared_block"] == detector.GRID["shared_block"]
+    for bad, field in (("k_max=3,4", "--vary"), ("gate=1", "--vary"), ("delta", "--vary"),
+                       ("delta=1,two", "--vary delta"), ("min_steps=0.5", "--vary min_steps")):
+        with pytest.raises(ConfigError) as e:
+            detector.grid_with([bad])
+        assert e.value.field == field
+    with pytest.raises(ConfigError) as e:  # a value out of range: named before anything compiles
+        detector.variant_params(CusumConfig(), {"disagreement_gate": -1.0})
+    assert e.value.field == "cusum.disagreement_gate"

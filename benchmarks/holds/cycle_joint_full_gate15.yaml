@@ -1,0 +1,9 @@
+# cycle at 60K, game_mbcd, the replay's best detector once the disagreement gate varies (issue 32): joint, calibration full, new_cost 5, recall_cost 5, clip 10, shared_block 1, gate 1.5 (the preset's 1.0).
+name: cycle_joint_full_gate15
+scenario: cycle
+algorithms: [game_mbcd]
+seeds: 4
+steps: 60000
+overrides:
+  quick:
+    cusum: {new_shift: joint, calibration: full, new_cost: 5.0, recall_cost: 5.0, llr_clip: 10.0, shared_block: 1.0, disagreement_gate: 1.5}
