@@ -1,0 +1,9 @@
+# stationary at 30K (3 seeds), game_mbcd, under the replay's best detector once the disagreement gate varies (issue 32): joint, calibration full, new_cost 5, recall_cost 5, clip 10, shared_block 1, gate 1.5; against docs/RESULTS.md's stationary table (the preset's detector).
+name: stationary_joint_full_gate15
+scenario: stationary
+algorithms: [game_mbcd]
+seeds: 3
+steps: 30000
+overrides:
+  quick:
+    cusum: {new_shift: joint, calibration: full, new_cost: 5.0, recall_cost: 5.0, llr_clip: 10.0, shared_block: 1.0, disagreement_gate: 1.5}
