@@ -309,6 +309,14 @@ def grid_with(vary) -> dict:
     return grid
 
 
+def parse_ranks(text: str) -> list[int]:
+    """--ranks "1,13,..." as ranks (1 = best); an error naming --ranks otherwise."""
+    items = [r.strip() for r in text.split(",") if r.strip()]
+    if not all(r.isdigit() and int(r) >= 1 for r in items):
+        raise ConfigError("--ranks", text, "must be ranks (1 = best), comma-separated")
+    return [int(r) for r in items]
+
+
 def replay(out: str, grid: dict | None = None, log=print, name: str = "detector.json") -> dict:
     """Every variant of the grid (the product of its values over the recorded preset's cusum
     settings) and the recorded default on every recorded run; writes out/<name> and returns it."""
@@ -434,14 +442,12 @@ def main(argv=None) -> None:
                      help=f"replace or add a grid axis (any of {', '.join(VARIABLE)}); "
                           "writes detector_vary.json")
     a = ap.parse_args(argv)
+    ranks = parse_ranks(a.ranks)  # bad --ranks or --vary: an error before a record trains
+    vary = getattr(a, "vary", [])
+    grid = grid_with(vary)
     if a.cmd == "record":
         record(a.algorithm, a.preset, a.families.split(","), list(range(a.seeds)), a.steps, a.out,
                set_overrides(a.set), a.fresh)
-    ranks = [int(r) for r in a.ranks.split(",") if r.strip().isdigit()]
-    if len(ranks) != len([r for r in a.ranks.split(",") if r]) or any(r < 1 for r in ranks):
-        raise ConfigError("--ranks", a.ranks, "must be ranks (1 = best), comma-separated")
-    vary = getattr(a, "vary", [])
-    grid = grid_with(vary)
     res = replay(a.out, grid, name="detector_vary.json" if vary else "detector.json")
     order = [v["variant"] for v in ranked(res)]
     if any(r > len(order) for r in ranks):

@@ -223,7 +223,7 @@ PRESET_DEFAULTS: dict[str, dict] = {
               # Its small models spread more (median 0.62) and are less sure than the public
               # code's, whose gate (0.5) and floor (1e-8) then detect nothing. The order-keeping
               # clip with a reference value on "new" and shared_block as in the recall test; the
-              # replay ranks variants with fewer false alarms first; three of them, run in the
+              # replay ranks variants with fewer false alarms first; four of them, run in the
               # closed loop, learned no better or cost mbcd a detection (docs/RESULTS.md,
               # "Detection").
               "cusum": {"dataset_capacity": 60000, "k_max": 4, "disagreement_gate": 1.0,

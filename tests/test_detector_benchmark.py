@@ -136,7 +136,7 @@ def test_evidence_within_is_the_cusum_of_the_right_hypothesis_from_each_change()
     cost, clip, shared block or floor; over seeds, and both below and above h."""
     obs_dim, delta, gate = 17, 2.0, 1.0
     cfg = CusumConfig(new_shift="joint", density_floor=0.0, min_steps=5000, disagreement_gate=gate, delta=delta)
-    maxima, above = [], []
+    maxima = []
     for seed in range(4):
         trace = _window_trace(seed)
         windows, live, right, where = detector.change_windows([trace])
@@ -177,7 +177,7 @@ def test_change_kinds_name_each_change_by_its_context_values_not_its_truth_id():
     assert labels == {0: "healthy", 1: "leg 0", 2: "3 m/s", 3: "wind -4 N"}  # seed 0 visits all four
 
 
-def test_vary_replaces_or_adds_grid_axes_and_names_the_field_of_bad_input():
+def test_vary_and_ranks_parse_and_name_the_field_of_bad_input():
     grid = detector.grid_with(["disagreement_gate=1,1.5", "new_cost=5", "calibration=off,full", "min_steps=900"])
     assert grid["disagreement_gate"] == (1.0, 1.5) and grid["new_cost"] == (5.0,) and grid["min_steps"] == (900,)
     assert grid["calibration"] == ("off", "full") and grid["shared_block"] == detector.GRID["shared_block"]
@@ -186,6 +186,11 @@ def test_vary_replaces_or_adds_grid_axes_and_names_the_field_of_bad_input():
         with pytest.raises(ConfigError) as e:
             detector.grid_with([bad])
         assert e.value.field == field
+    assert detector.parse_ranks("1, 13,247") == [1, 13, 247] and detector.parse_ranks("") == []
+    for bad in ("0", "1,x", "-2", "1.5"):
+        with pytest.raises(ConfigError) as e:
+            detector.parse_ranks(bad)
+        assert e.value.field == "--ranks"
     with pytest.raises(ConfigError) as e:  # a value out of range: named before anything compiles
         detector.variant_params(CusumConfig(), {"disagreement_gate": -1.0})
     assert e.value.field == "cusum.disagreement_gate"
