@@ -180,6 +180,8 @@ def test_detection_metrics_match_hand_count(written):
     assert g["false_alarms"] == {"mean": 3.0, "std": 0.0, "n": 4}
     assert not p["has_detector"] and g["has_detector"]
     assert p["detection_delay"][0]["n"] == 0 and p["false_alarms"]["mean"] == 0.0
+    assert g["handled_right"][0]["n"] == 4 and p["handled_right"][0]["n"] == 0  # not judged: no detector
+    assert p["handled_right_share"]["mean"] is None
     assert p["contexts_created"]["mean"] == 1.0
 
 

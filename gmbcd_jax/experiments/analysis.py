@@ -243,8 +243,9 @@ def classify_switches(ev_step: np.ndarray, changes: Sequence[Mapping[str, Any]],
 
 
 def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence[Mapping[str, Any]],
-                window: int, k: int = K_PRE, n_post: int = N_POST) -> dict:
-    """Every per-seed number of one run (its rows of episodes.csv and events.csv)."""
+                window: int, k: int = K_PRE, n_post: int = N_POST, detector: bool = True) -> dict:
+    """Every per-seed number of one run (its rows of episodes.csv and events.csv); without a
+    detector no change is judged handled right or not (NaN)."""
     ep = episodes.sort_values("t_end")
     t_end, ret = ep["t_end"].to_numpy(np.int64), ep["return"].to_numpy(np.float64)
     ev = events.sort_values("step", kind="stable")
@@ -257,7 +258,7 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
     kinds = classify_switches(ev_step, changes, contexts, window, [d[1] for d in detections])[is_switch]
     slots = slot_truths(ev_step, ev_target, was_new, contexts)
     handled = [right_context(c, d[1], ev_target, was_new, slots, contexts) * (d[0] <= PROMPT_STEPS)
-               for c, d in zip(changes, detections)]
+               if detector else math.nan for c, d in zip(changes, detections)]
     scored = [h for h in handled if not math.isnan(h)]  # the changes right_context scores
     ev_ret, ev_vel = (ep[c].to_numpy(np.float64) if c in ep.columns else np.full(len(ep), np.nan)
                       for c in ("eval_return", "eval_velocity"))
@@ -351,8 +352,8 @@ def summary_from(res: Results, k: int = K_PRE, n_post: int = N_POST, window: int
         ep = res.episodes[res.episodes["algorithm"] == alg]
         ev = res.events[res.events["algorithm"] == alg]
         seeds = sorted(ep["seed"].unique().tolist())
-        runs = {s: run_metrics(ep[ep["seed"] == s], ev[ev["seed"] == s], contexts, window, k, n_post)
-                for s in seeds}
+        runs = {s: run_metrics(ep[ep["seed"] == s], ev[ev["seed"] == s], contexts, window, k, n_post,
+                               has_detector(alg)) for s in seeds}
         if res.loglik is not None and alg in set(res.loglik["algorithm"]):
             ll = res.loglik[res.loglik["algorithm"] == alg]
             for s in seeds:
