@@ -50,7 +50,7 @@ from gmbcd_jax.detection.cusum import (CALIBRATIONS, CusumConfig, Evidence, cusu
                                        cusum_gate, cusum_statistics, hypothesis_log_likelihoods)
 from gmbcd_jax.envs import schedules
 from gmbcd_jax.experiments.analysis import PROMPT_STEPS
-from gmbcd_jax.trainer.runner import BatchRun
+from gmbcd_jax.trainer.runner import BatchRun, chunk_sizes
 from gmbcd_jax.validation import ConfigError
 
 FAMILIES = ("stationary", "cycle", "random")
@@ -115,10 +115,10 @@ def record(algorithm: str, preset: str, families, seeds, steps: int, out: str, o
     earlier = _earlier_records(out, meta, fresh)
     runs = [(f, s) for f in families for s in seeds]
     batch = BatchRun(cfg, [scenario(f, s, steps) for f, s in runs], [s for _, s in runs])
-    chunk = batch.chunk(cfg.chunk_episodes)
-    state, parts, t0 = batch.init(), [], time.perf_counter()
-    for done in range(cfg.chunk_episodes, cfg.n_episodes + 1, cfg.chunk_episodes):
-        state, m = chunk(state, batch.params)
+    state, parts, t0, done = batch.init(), [], time.perf_counter(), 0
+    for n in chunk_sizes(0, cfg.n_episodes, cfg.chunk_episodes):
+        state, m = batch.chunk(n)(state, batch.params)
+        done += n
         m = jax.device_get(m)
         parts.append({**{k: np.asarray(v).reshape((len(batch.seeds), -1) + v.shape[3:])
                          for k, v in m.trace.items()},

@@ -374,3 +374,11 @@ def test_compiled_programs_of_older_configs_are_released():
     alive = [r() is not None for r in refs]
     assert alive == [False] * 2 + [True] * runner.JIT_CONFIGS, alive
     assert list(runner._JIT_CACHE)[-1] == cfgs[-runner.JIT_CONFIGS]
+
+
+@pytest.mark.parametrize("start, total, size, want", [(0, 3, 2, [2, 1]), (0, 60, 5, [5] * 12),
+                                                      (4, 10, 5, [5, 1]), (10, 10, 5, [])])
+def test_chunk_sizes_cover_every_episode_once(start, total, size, want):
+    """Every episode from start to total in one chunk, none longer than size (the runner's and the
+    detector benchmark's record loop)."""
+    assert runner.chunk_sizes(start, total, size) == want

@@ -138,6 +138,11 @@ def _jitted(cfg: Config, what, build, **jit_kwargs):
     return fns[what]
 
 
+def chunk_sizes(start: int, total: int, size: int) -> list[int]:
+    """The episodes of each chunk from episode start to total: chunks of size, the last one shorter."""
+    return [min(size, total - e) for e in range(start, total, size)]
+
+
 def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[int], out_dir: str, *,
         resume: bool = False, progress: bool = True, devices=None, label: str | None = None,
         max_chunks: int | None = None, run_dirs: Sequence[str] | None = None,
@@ -178,11 +183,10 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
     total, ep_len, n_runs = cfg.n_episodes, cfg.episode_length, len(batch.seeds)
     bar = tqdm(total=cfg.total_steps, initial=start * ep_len, unit="step", disable=not progress,
                desc=f"{label} x{n_runs}", dynamic_ncols=True)
-    episode, chunks, full_warned = start, 0, set()
+    episode, full_warned = start, set()
     timing = TimingLog(os.path.join(out_dir, "timing.csv"), n_runs, ep_len, fresh=start == 0)
     try:
-        while episode < total and (max_chunks is None or chunks < max_chunks):
-            n = min(cfg.chunk_episodes, total - episode)
+        for n in chunk_sizes(start, total, cfg.chunk_episodes)[:max_chunks]:
             t0 = time.perf_counter()
             state, metrics = batch.chunk(n)(state, batch.params)
             metrics = jax.device_get(metrics)
@@ -191,7 +195,6 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
             _raise_on_fault(metrics, batch.seeds, ep_len, label, ckpt)
             full_warned = _warn_full_library(state, batch.seeds, cfg, label, full_warned)
             episode += n
-            chunks += 1
             ckpt.save(episode, state)
             timing.append(episode, elapsed)
             bar.set_postfix_str(f"{n * ep_len * n_runs / elapsed:,.0f} env steps/s over {n_runs} runs")
