@@ -10,11 +10,14 @@ returns and evaluations.
 `replay` runs detector variants (values of `cusum.*`, traced) over that evidence with the trainer's
 own CUSUM functions, every run x variant as one vmapped scan. A variant starts on the run's first
 slot; at each of its alarms it scores the alarm and then takes the true context's slot (the one
-the oracle holds), so every alarm is judged on the models a perfectly segmented run has: the
+the oracle holds), so every alarm is judged on the models a perfectly segmented run has, among
+the slots the variant has been live in (the oracle's slot of a context it has not yet opened
+would not exist in its closed loop): the
 first alarm in a true context after its change is that change's detection (delay; a first visit
 should open a new context, a revisit recall the context's slot), any other alarm is a false one.
-Per kind of change it tables how many each variant handles right within 200 steps, and how many
-any variant could: those whose right hypothesis's statistic, from 0 at the change, crosses h
+Per kind of change it tables how many each variant handles right within 200 steps, what its
+misses got instead (late, no alarm, a new context on a revisit, another context recalled), and
+how many any variant could: those whose right hypothesis's statistic, from 0 at the change, crosses h
 within 200 steps (the grid's ceiling on the recorded models).
 Until a variant's first alarm its statistic is exactly the closed-loop detector's on the run the
 evidence came from (tests/test_detector_benchmark.py checks it); after that it is an open-loop
@@ -152,28 +155,33 @@ def variant_params(base: CusumConfig, variant: dict):
     return cfg.params()
 
 
-def _statistics(W, x: dict, z, params, obs_dim: int):
-    """One step of the trainer's CUSUM statistic on a trace step x with live slot z."""
+def _statistics(W, x: dict, z, params, obs_dim: int, known=True):
+    """One step of the trainer's CUSUM statistic on a trace step x with live slot z, over the
+    recorded slots that are known (bool [K_max]; all by default)."""
     mode = params.calibration
     ev = Evidence(loglik=x["loglik"][:, mode], logvar=x["logvar"][:, mode], var=x["var"][:, mode],
                   obs_dim=obs_dim)
-    known, new = hypothesis_log_likelihoods(ev, x["gap"][z, mode], z, params)
+    loglik_known, new = hypothesis_log_likelihoods(ev, x["gap"][z, mode], z, params)
     gate = cusum_gate(x["steps"][z], x["disagreement"][z], params)
-    return cusum_statistics(W, known, new, x["active"], z, gate, params)
+    return cusum_statistics(W, loglik_known, new, x["active"] & known, z, gate, params)
 
 
 def _replay_one(trace: dict, params, obs_dim: int):
-    """Alarms of one variant on one run's trace: per step (alarm, target, live slot)."""
+    """Alarms of one variant on one run's trace: per step (alarm, target, live slot). The variant
+    knows the slots it has been live in: the oracle's slot for a context the variant has not yet
+    opened is no hypothesis of its own (in a closed loop it would not exist)."""
     k_max = trace["active"].shape[-1]
 
     def step(carry, x):
-        W, z = carry
-        W = _statistics(W, x, z, params, obs_dim)
+        W, z, known = carry
+        W = _statistics(W, x, z, params, obs_dim, known)
         W, alarm, target = cusum_decide(W, z, params.h)
-        return (W, jnp.where(alarm, x["next_z"], z)), (alarm, target, z)
+        z_next = jnp.where(alarm, x["next_z"], z)
+        return (W, z_next, known | (jnp.arange(k_max) == z_next)), (alarm, target, z)
 
     xs = {**trace, "next_z": jnp.concatenate([trace["z"][1:], trace["z"][-1:]])}
-    return jax.lax.scan(step, (jnp.zeros(k_max + 1), trace["z"][0]), xs)[1]
+    z0 = trace["z"][0]
+    return jax.lax.scan(step, (jnp.zeros(k_max + 1), z0, jnp.arange(k_max) == z0), xs)[1]
 
 
 @functools.partial(jax.jit, static_argnums=2)
@@ -231,6 +239,21 @@ def context_label(values) -> str:
     return ", ".join(parts) or "healthy"
 
 
+def truth_labels(scn: schedules.Scenario) -> dict[int, str]:
+    """Each true context id of a scenario -> its name (context_label)."""
+    values, ids = np.asarray(scn.values), np.asarray(scn.truth_id)
+    return {int(i): context_label(values[c]) for c, i in enumerate(ids) if np.asarray(scn.duration)[c] > 0}
+
+
+def miss(change: dict) -> str | None:
+    """What a change handled wrong got instead (None: handled right within 200 steps): "late"
+    (right, after 200 steps), "none" (no alarm while it held), "new" (a new context on a revisit)
+    or the name of the context recalled (change["to_label"])."""
+    if change["right"]:
+        return None if _in_time(change) else "late"
+    return "none" if change["delay"] is None else "new" if change["to"] == -1 else change["to_label"]
+
+
 def change_kinds(scn: schedules.Scenario, trace: dict) -> list[tuple[int, str, bool]]:
     """Per true change of a run's trace: (step, "<context>, first visit|revisit", revisit)."""
     values = np.asarray(scn.values)
@@ -242,16 +265,21 @@ def change_kinds(scn: schedules.Scenario, trace: dict) -> list[tuple[int, str, b
 def score(alarm: np.ndarray, target: np.ndarray, truth: np.ndarray, z_oracle: np.ndarray,
           k_max: int) -> dict:
     """One run's alarms against its true change points: per change (step, delay or None, revisit,
-    right: opened new on a first visit / recalled the truth's slot on a revisit), false alarms."""
+    right: opened new on a first visit / recalled the truth's slot on a revisit, to: the true
+    context id of the slot its first alarm switched to, -1 for a new one, None without alarm),
+    false alarms."""
     alarms = np.flatnonzero(alarm)
+    held = dict(zip(z_oracle[1:].tolist(), truth[:-1].tolist()))  # the oracle's slot -> true context
     changes, detecting = [], set()
     for ch in true_changes(truth, z_oracle, k_max):
         c = ch["step"]
         hit = alarms[(alarms >= c) & (alarms < ch["end"])]
         if hit.size:
             detecting.add(int(hit[0]))
+        to = int(target[hit[0]]) if hit.size else None
         changes.append({"step": c, "delay": int(hit[0] - c) if hit.size else None, "revisit": ch["revisit"],
-                        "right": bool(hit.size and int(target[hit[0]]) == ch["right"])})
+                        "right": bool(hit.size and to == ch["right"]),
+                        "to": None if to is None else -1 if to == k_max else held[to]})
     false = [int(a) for a in alarms if int(a) not in detecting]
     return {"changes": changes, "false_alarms": len(false), "false_alarm_steps": false[:20]}
 
@@ -340,7 +368,9 @@ def replay(out: str, grid: dict | None = None, log=print, name: str = "detector.
     windows, live, right, where = change_windows(traces)
     reach = np.asarray(evidence_within({k: jnp.asarray(v) for k, v in windows.items()}, jnp.asarray(live),
                                        jnp.asarray(right), params, obs_dim)) > np.asarray(params.h)[:, None]
-    kinds = {r: change_kinds(scenario(f, s, meta["steps"]), traces[r]) for r, (f, s) in enumerate(runs)}
+    scns = [scenario(f, s, meta["steps"]) for f, s in runs]
+    kinds = {r: change_kinds(scn, traces[r]) for r, scn in enumerate(scns)}
+    labels = [truth_labels(scn) for scn in scns]
     changes = [dict(zip(("step", "kind", "revisit"), kinds[r][i]), run=list(runs[r]),
                     evidence_any=bool(reach[:, n].any())) for n, (r, i) in enumerate(where)]
     rows = []
@@ -349,7 +379,9 @@ def replay(out: str, grid: dict | None = None, log=print, name: str = "detector.
                     **score(alarm[v, r], target[v, r], traces[r]["truth"], traces[r]["z"], k_max)}
                    for r in range(len(runs))]
         for n, (r, i) in enumerate(where):
-            per_run[r]["changes"][i].update(kind=kinds[r][i][1], evidence=bool(reach[v, n]))
+            c = per_run[r]["changes"][i]
+            c.update(kind=kinds[r][i][1], evidence=bool(reach[v, n]),
+                     to_label=None if c["to"] is None else "new" if c["to"] == -1 else labels[r][c["to"]])
         for family in dict.fromkeys(f for f, _ in runs):
             mine = [p for p, (f, _) in zip(per_run, runs) if f == family]
             rows.append({"variant": variant, "family": family, **summarize(mine, meta["steps"]),
@@ -399,6 +431,10 @@ def table(result: dict, variants=None) -> str:
     return "\n".join(lines)
 
 
+def _variant_name(v: dict) -> str:
+    return ", ".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v.values())
+
+
 def per_change_table(result: dict, variants) -> str:
     """Markdown: per kind of change (over every recorded family), how many each variant handles
     right within 200 steps, and how many any variant's right hypothesis has the evidence for
@@ -410,13 +446,30 @@ def per_change_table(result: dict, variants) -> str:
         for c in (c for r in result["rows"] if r["variant"] == v for run in r["per_run"] for c in run["changes"]):
             done[c["kind"]] += bool(c["right"] and _in_time(c))
         right.append(done)
-    name = lambda v: ", ".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v.values())
-    head = "| change into | " + " | ".join(name(v) for v in variants) + " | evidence ≤ 200, any variant |"
+    head = "| change into | " + " | ".join(_variant_name(v) for v in variants) + " | evidence ≤ 200, any variant |"
     lines = [head, "|---" * (head.count("|") - 1) + "|"]
     for k in kinds:
         n = sum(c["kind"] == k for c in result["changes"])
         ev = sum(c["evidence_any"] for c in result["changes"] if c["kind"] == k)
         lines.append(f"| {k} | " + " | ".join(f"{d[k]} of {n}" for d in right) + f" | {ev} of {n} |")
+    return "\n".join(lines)
+
+
+def misses_table(result: dict, variants) -> str:
+    """Markdown: per kind of change, what each variant's misses got instead (miss), most often first."""
+    kinds = list(dict.fromkeys(c["kind"] for c in sorted(result["changes"], key=lambda c: c["revisit"])))
+    got = []
+    for v in variants:
+        count = {k: {} for k in kinds}
+        for c in (c for r in result["rows"] if r["variant"] == v for run in r["per_run"] for c in run["changes"]):
+            m = miss(c)
+            if m is not None:
+                count[c["kind"]][m] = count[c["kind"]].get(m, 0) + 1
+        got.append(count)
+    cell = lambda d: ", ".join(f"{m} {n}" for m, n in sorted(d.items(), key=lambda x: -x[1])) or "-"
+    head = "| change into | " + " | ".join(_variant_name(v) for v in variants) + " |"
+    lines = [head, "|---" * (head.count("|") - 1) + "|"]
+    lines += [f"| {k} | " + " | ".join(cell(g[k]) for g in got) + " |" for k in kinds]
     return "\n".join(lines)
 
 
@@ -456,6 +509,7 @@ def main(argv=None) -> None:
     shown = best + [res["default"]] * (res["default"] not in best)
     print(table(res, shown))
     print(per_change_table(res, shown))
+    print(misses_table(res, shown))
 
 
 if __name__ == "__main__":

@@ -49,6 +49,33 @@ def test_replay_equals_the_closed_loop_detector_until_its_first_switch():
     assert len(firsts) >= 3 and len(set(firsts)) > 1  # switches happened, not one trajectory's
 
 
+def test_the_oracles_slot_of_a_context_the_variant_has_not_opened_is_no_hypothesis():
+    """A first visit at step 20 (the oracle's slot 1 active from 21, its own model explaining the
+    data, 40 nats a step above the live model, which would cross h = 100 at step 23): the replayed
+    variant never knew slot 1, so its alarm is "new" (K_max), at the step the "new" hypothesis's
+    own ratio (numpy float64) crosses h."""
+    from gmbcd_jax.models.ensemble import LOG_2PI
+    T, K, D = 60, 3, 18
+    loglik = np.zeros((T, K, 3, 2))
+    loglik[:, 0] = [-20.0, -1.0]
+    loglik[20:, 0] = [-60.0, -1.0]  # the change: the live model loses 40 nats on the dynamics
+    loglik[:, 1] = [-20.0, -1.0]    # the oracle's slot of the new context
+    loglik[:, 2] = -1e3
+    trace = {"loglik": loglik, "logvar": np.zeros((T, K, 3, 2)), "var": np.ones((T, K, 3, 2)),
+             "gap": np.zeros((T, K, 3, K, 2)), "disagreement": np.zeros((T, K)),
+             "steps": np.full((T, K), 10_000), "active": np.arange(K)[None] < np.where(np.arange(T) >= 21, 2, 1)[:, None],
+             "z": np.where(np.arange(T) >= 21, 1, 0), "truth": np.where(np.arange(T) >= 20, 1, 0)}
+    base = CusumConfig(h=100.0, delta=2.0, new_shift="joint", min_steps=0, disagreement_gate=1.0,
+                       density_floor=0.0)
+    alarm, target, live = (np.asarray(x) for x in detector._replay_one(
+        {k: jnp.asarray(v) for k, v in trace.items()}, detector.variant_params(base, {}), D - 1))
+    new_ratio = -0.5 * D * (4.0 + LOG_2PI) - (-61.0)  # log N(y; y + 2 std, var = 1) - live, per step
+    slot1_cross = 21 + int(100.0 // 40.0)              # were slot 1 a hypothesis
+    first = int(np.flatnonzero(alarm)[0])
+    assert first == 20 + int(100.0 // new_ratio) > slot1_cross
+    assert int(target[first]) == K and np.all(live[:first + 1] == 0)
+
+
 def test_score_counts_delays_recalls_and_false_alarms():
     """A run healthy -> 3 m/s -> healthy (changes at 10 and 20): alarms at 5 (false), 12 (new),
     15 (false), 23 (recall of slot 0, the truth's); k_max 3 (target 3 = new)."""
@@ -60,14 +87,28 @@ def test_score_counts_delays_recalls_and_false_alarms():
     target[[5, 12, 15, 23]] = [3, 3, 0, 0]
     s = detector.score(alarm, target, truth, z, k_max=3)
     assert s["false_alarms"] == 2 and s["false_alarm_steps"] == [5, 15]
-    assert s["changes"] == [{"step": 10, "delay": 2, "revisit": False, "right": True},
-                            {"step": 20, "delay": 3, "revisit": True, "right": True}]
+    assert s["changes"] == [{"step": 10, "delay": 2, "revisit": False, "right": True, "to": -1},
+                            {"step": 20, "delay": 3, "revisit": True, "right": True, "to": 0}]
     target[23] = 3  # the revisit opened a new context
     s = detector.score(alarm, target, truth, z, k_max=3)
-    assert not s["changes"][1]["right"]
+    assert not s["changes"][1]["right"] and s["changes"][1]["to"] == -1
+    target[12] = 0  # the first visit recalled slot 0, whose true context is 0
+    assert detector.score(alarm, target, truth, z, k_max=3)["changes"][0] == \
+        {"step": 10, "delay": 2, "revisit": False, "right": False, "to": 0}
     row = detector.summarize([s], steps=30)
     assert row["recalled"] == 0.0 and row["new_on_first_visit"] == 1.0 and row["found_within_200"] == 1.0
     assert row["false_alarms_per_60k_max"] == 2 * 60000 / 30 and not detector.meets_target(row)
+
+
+def test_a_miss_names_what_the_change_got_instead():
+    base = {"revisit": True, "to_label": None}
+    assert detector.miss({**base, "right": True, "delay": 150, "to": 0}) is None
+    assert detector.miss({**base, "right": True, "delay": 201, "to": 0}) == "late"
+    assert detector.miss({**base, "right": False, "delay": None, "to": None}) == "none"
+    assert detector.miss({**base, "right": False, "delay": 40, "to": -1}) == "new"
+    assert detector.miss({**base, "right": False, "delay": 40, "to": 0, "to_label": "healthy"}) == "healthy"
+    labels = detector.truth_labels(detector.scenario("cycle", 0, 60000))
+    assert sorted(labels.values()) == ["3 m/s", "healthy", "leg 0", "wind -4 N"]
 
 
 def test_random_family_scenarios_differ_per_seed_and_revisit():
