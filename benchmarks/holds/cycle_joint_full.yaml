@@ -1,4 +1,4 @@
-# cycle at 60K, game_mbcd, the detector the quick replay of stationary, cycle and random ranks first (issue 32): joint, calibration full, a reference value of 2 on the known hypotheses, clip 10, shared_block 1.
+# cycle at 60K, game_mbcd, the detector the quick replay ranks third (issue 32; rank 3, its first with the joint "new"): joint, calibration full, a reference value of 2 on the known hypotheses, clip 10, shared_block 1.
 name: cycle_joint_full
 scenario: cycle
 algorithms: [game_mbcd]

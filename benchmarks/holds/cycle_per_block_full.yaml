@@ -1,4 +1,4 @@
-# cycle at 60K, game_mbcd, the detector the quick replay of cycle and random ranks first (issue 32; rank 45 with the stationary family): per_block, calibration full, a reference value of 5 on "new" and 2 on the known hypotheses, clip 10, shared_block 1.
+# cycle at 60K, game_mbcd, the quick replay's per-block, calibrated detector (issue 32; rank 45: one stationary false alarm): per_block, calibration full, a reference value of 5 on "new" and 2 on the known hypotheses, clip 10, shared_block 1.
 name: cycle_per_block_full
 scenario: cycle
 algorithms: [game_mbcd]

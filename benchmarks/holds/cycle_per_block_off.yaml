@@ -1,4 +1,4 @@
-# cycle at 60K, game_mbcd, the detector the three-family quick replay ranks first among the per-block ones (issue 32; rank 13, no false alarm on the 24 runs): per_block, calibration off, a reference value of 5 on "new" and 2 on the known hypotheses, clip 10, shared_block 1.
+# cycle at 60K, game_mbcd, the detector the quick replay ranks first (issue 32; rank 1, no false alarm on the 24 runs): per_block, calibration off, a reference value of 5 on "new" and 2 on the known hypotheses, clip 10, shared_block 1.
 name: cycle_per_block_off
 scenario: cycle
 algorithms: [game_mbcd]

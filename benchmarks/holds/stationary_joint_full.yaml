@@ -1,4 +1,4 @@
-# stationary at 30K (3 seeds), game_mbcd, under the detector the quick replay of stationary, cycle and random ranks first (issue 32): joint, calibration full, a reference value of 2 on the known hypotheses, clip 10, shared_block 1; against docs/RESULTS.md's stationary table (the preset's detector).
+# stationary at 30K (3 seeds), game_mbcd, under the detector the quick replay ranks third (issue 32; rank 3, its first with the joint "new"): joint, calibration full, a reference value of 2 on the known hypotheses, clip 10, shared_block 1; against docs/RESULTS.md's stationary table (the preset's detector).
 name: stationary_joint_full
 scenario: stationary
 algorithms: [game_mbcd]

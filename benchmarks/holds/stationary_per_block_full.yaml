@@ -1,4 +1,4 @@
-# stationary at 30K (3 seeds), game_mbcd, under the detector the quick replay ranks first (issue 32): per_block, calibration full, a reference value of 5 on "new" and 2 on the known hypotheses, clip 10, shared_block 1; against docs/RESULTS.md's stationary table (the preset's detector).
+# stationary at 30K (3 seeds), game_mbcd, under the quick replay's per-block, calibrated detector (issue 32; rank 45): per_block, calibration full, a reference value of 5 on "new" and 2 on the known hypotheses, clip 10, shared_block 1; against docs/RESULTS.md's stationary table (the preset's detector).
 name: stationary_per_block_full
 scenario: stationary
 algorithms: [game_mbcd]

@@ -1,4 +1,4 @@
-# stationary at 30K (3 seeds), game_mbcd, the detector the three-family quick replay ranks first among the per-block ones (issue 32; rank 13): per_block, calibration off, a reference value of 5 on "new" and 2 on the known hypotheses, clip 10, shared_block 1; against docs/RESULTS.md's stationary table (the preset's detector).
+# stationary at 30K (3 seeds), game_mbcd, the detector the quick replay ranks first (issue 32; rank 1): per_block, calibration off, a reference value of 5 on "new" and 2 on the known hypotheses, clip 10, shared_block 1; against docs/RESULTS.md's stationary table (the preset's detector).
 name: stationary_per_block_off
 scenario: stationary
 algorithms: [game_mbcd]
