@@ -223,9 +223,10 @@ PRESET_DEFAULTS: dict[str, dict] = {
               # Its small models spread more (median 0.62) and are less sure than the public
               # code's, whose gate (0.5) and floor (1e-8) then detect nothing. The order-keeping
               # clip with a reference value on "new" and shared_block as in the recall test; the
-              # replay ranks variants with fewer false alarms first; four of them, run in the
-              # closed loop, learned no better or cost mbcd a detection (docs/RESULTS.md,
-              # "Detection").
+              # replay ranks variants with fewer false alarms first; of the six run in the closed
+              # loop, four learned no better or cost mbcd a detection, and two (the gate at 1.5
+              # or 2) detect better and learn as well in every run so far, mbcd's stationary
+              # (gate 1.5) or any mbcd run (gate 2) not yet done (docs/RESULTS.md, "Detection").
               "cusum": {"dataset_capacity": 60000, "k_max": 4, "disagreement_gate": 1.0,
                         "density_floor": 1e-30, "llr_clip": 10.0, "new_cost": 3.0,
                         "shared_block": 2.0}},
