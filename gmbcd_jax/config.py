@@ -225,8 +225,8 @@ PRESET_DEFAULTS: dict[str, dict] = {
               # clip with a reference value on "new" and shared_block as in the recall test; the
               # replay ranks variants with fewer false alarms first; of the six run in the closed
               # loop, four learned no better or cost mbcd a detection, and two (the gate at 1.5
-              # or 2) detect better and learn as well in every run so far, mbcd's stationary
-              # (gate 1.5) or any mbcd run (gate 2) not yet done (docs/RESULTS.md, "Detection").
+              # or 2) detect better and learn as well in every run so far: gate 1.5 for both
+              # algorithms on every study, gate 2 not yet for mbcd (docs/RESULTS.md, "Detection").
               "cusum": {"dataset_capacity": 60000, "k_max": 4, "disagreement_gate": 1.0,
                         "density_floor": 1e-30, "llr_clip": 10.0, "new_cost": 3.0,
                         "shared_block": 2.0}},
