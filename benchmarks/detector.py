@@ -248,10 +248,10 @@ def truth_labels(scn: schedules.Scenario) -> dict[int, str]:
 def miss(change: dict) -> str | None:
     """What a change handled wrong got instead (None: handled right within 200 steps): "late"
     (right, after 200 steps), "none" (no alarm while it held), "new" (a new context on a revisit)
-    or the name of the context recalled (change["to_label"])."""
+    or the name of the context recalled (change["to_label"], "new" for a new one)."""
     if change["right"]:
         return None if _in_time(change) else "late"
-    return "none" if change["delay"] is None else "new" if change["to"] == -1 else change["to_label"]
+    return "none" if change["delay"] is None else change["to_label"]
 
 
 def change_kinds(scn: schedules.Scenario, trace: dict) -> list[tuple[int, str, bool]]:
@@ -435,15 +435,25 @@ def _variant_name(v: dict) -> str:
     return ", ".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v.values())
 
 
+def _change_kinds_in_order(result: dict) -> list[str]:
+    """The kinds of change the replay met, first visits first."""
+    return list(dict.fromkeys(c["kind"] for c in sorted(result["changes"], key=lambda c: c["revisit"])))
+
+
+def _changes_of(result: dict, variant: dict):
+    """Every scored change of a variant, over its families and runs."""
+    return (c for r in result["rows"] if r["variant"] == variant for run in r["per_run"] for c in run["changes"])
+
+
 def per_change_table(result: dict, variants) -> str:
     """Markdown: per kind of change (over every recorded family), how many each variant handles
     right within 200 steps, and how many any variant's right hypothesis has the evidence for
     (its W, from 0 at the change, crosses h within 200 steps: the grid's ceiling on these models)."""
-    kinds = list(dict.fromkeys(c["kind"] for c in sorted(result["changes"], key=lambda c: c["revisit"])))
+    kinds = _change_kinds_in_order(result)
     right = []
     for v in variants:
         done = {k: 0 for k in kinds}
-        for c in (c for r in result["rows"] if r["variant"] == v for run in r["per_run"] for c in run["changes"]):
+        for c in _changes_of(result, v):
             done[c["kind"]] += bool(c["right"] and _in_time(c))
         right.append(done)
     head = "| change into | " + " | ".join(_variant_name(v) for v in variants) + " | evidence ≤ 200, any variant |"
@@ -457,11 +467,11 @@ def per_change_table(result: dict, variants) -> str:
 
 def misses_table(result: dict, variants) -> str:
     """Markdown: per kind of change, what each variant's misses got instead (miss), most often first."""
-    kinds = list(dict.fromkeys(c["kind"] for c in sorted(result["changes"], key=lambda c: c["revisit"])))
+    kinds = _change_kinds_in_order(result)
     got = []
     for v in variants:
         count = {k: {} for k in kinds}
-        for c in (c for r in result["rows"] if r["variant"] == v for run in r["per_run"] for c in run["changes"]):
+        for c in _changes_of(result, v):
             m = miss(c)
             if m is not None:
                 count[c["kind"]][m] = count[c["kind"]].get(m, 0) + 1

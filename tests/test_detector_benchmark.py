@@ -105,7 +105,7 @@ def test_a_miss_names_what_the_change_got_instead():
     assert detector.miss({**base, "right": True, "delay": 150, "to": 0}) is None
     assert detector.miss({**base, "right": True, "delay": 201, "to": 0}) == "late"
     assert detector.miss({**base, "right": False, "delay": None, "to": None}) == "none"
-    assert detector.miss({**base, "right": False, "delay": 40, "to": -1}) == "new"
+    assert detector.miss({**base, "right": False, "delay": 40, "to": -1, "to_label": "new"}) == "new"
     assert detector.miss({**base, "right": False, "delay": 40, "to": 0, "to_label": "healthy"}) == "healthy"
     labels = detector.truth_labels(detector.scenario("cycle", 0, 60000))
     assert sorted(labels.values()) == ["3 m/s", "healthy", "leg 0", "wind -4 N"]
