@@ -6,4 +6,4 @@ seeds: 4
 steps: 60000
 overrides:
   quick:
-    cusum: {new_shift: joint, calibration: full, new_cost: 0.0, recall_cost: 2.0, llr_clip: 10.0, shared_block: 1.0}
+    cusum: {new_shift: joint, calibration: full, new_cost: 0.0, recall_cost: 2.0, llr_clip: 10.0, shared_block: 1.0, disagreement_gate: 1.0}

@@ -1,4 +1,4 @@
-# stationary at 30K (3 seeds), game_mbcd, under the replay's first once the gate and delta vary (issue 32; rank 1 of the replay over gate and delta): per_block, calibration off, new_cost 12, recall_cost 5, clip 10, shared_block 1, gate 2, delta 1.5; against docs/RESULTS.md's stationary table (the preset's detector).
+# stationary at 30K (3 seeds), game_mbcd, under the replay's first once the gate and delta vary (issue 32; rank 1 of the replay over gate and delta): per_block, calibration off, new_cost 12, recall_cost 5, clip 10, shared_block 1, gate 2, delta 1.5; figures in docs/RESULTS.md ("Detection").
 name: stationary_per_block_gate2
 scenario: stationary
 algorithms: [game_mbcd]
