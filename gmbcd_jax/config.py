@@ -221,15 +221,15 @@ PRESET_DEFAULTS: dict[str, dict] = {
               "sac": {"hidden": [256, 256], "batch_size": 256},
               "schedule": {"d_sub_size": 2048, "sim_capacity": 100000, "random_steps": 5000},
               # Its small models spread more (median 0.62) and are less sure than the public
-              # code's, whose gate (0.5) and floor (1e-8) then detect nothing. The joint "new"
-              # with each context's holdout calibration, reference values on every hypothesis,
-              # the order-keeping clip and a shared block: no false alarm on the detector
-              # benchmark's 24 runs (rank 8 of its replay over gate and delta), and the only
-              # variant run in the closed loop that detects at least as well and learns as well
-              # for game_mbcd and mbcd on every quick study (docs/RESULTS.md, "Detection").
-              "cusum": {"dataset_capacity": 60000, "k_max": 4, "new_shift": "joint",
-                        "calibration": "full", "disagreement_gate": 1.5, "density_floor": 1e-30,
-                        "llr_clip": 10.0, "new_cost": 5.0, "recall_cost": 5.0, "shared_block": 1.0}},
+              # code's, whose gate (0.5) and floor (1e-8) then detect nothing. The order-keeping
+              # clip with a reference value on "new" and shared_block as in the recall test; the
+              # replay ranks variants with fewer false alarms first; of the six run in the closed
+              # loop, none detects at least as well and learns as well for both algorithms on
+              # every quick study: the gate at 2 misses mbcd's leg drift, the joint "new" at gate
+              # 1.5 the target velocity's jump (docs/RESULTS.md, "Detection").
+              "cusum": {"dataset_capacity": 60000, "k_max": 4, "disagreement_gate": 1.0,
+                        "density_floor": 1e-30, "llr_clip": 10.0, "new_cost": 3.0,
+                        "shared_block": 2.0}},
     # Test-sized: seconds per few thousand steps. MuJoCo's C engine steps the physics: the same
     # model, compiled in a third of MJX's time on a CPU (tests that check MJX set env.physics).
     "tiny": {"env": {"episode_length": 100, "physics": "mujoco_c"},

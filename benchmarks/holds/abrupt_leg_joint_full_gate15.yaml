@@ -1,4 +1,4 @@
-# abrupt_leg at 60K (2 seeds, as the quick study), [mbcd, game_mbcd] under the quick preset's detector, pinned (the gate replay's joint, calibrated one, rank 8 of the replay over gate and delta; issue 32): joint, calibration full, new_cost 5, recall_cost 5, clip 10, shared_block 1, gate 1.5; figures in docs/RESULTS.md ("Detection").
+# abrupt_leg at 60K (2 seeds, as the quick study), [mbcd, game_mbcd] under the gate replay's joint, calibrated variant (issue 32; rank 8 of the replay over gate and delta): joint, calibration full, new_cost 5, recall_cost 5, clip 10, shared_block 1, gate 1.5; figures in docs/RESULTS.md ("Detection").
 name: abrupt_leg_joint_full_gate15
 scenario: abrupt_leg
 algorithms: [mbcd, game_mbcd]

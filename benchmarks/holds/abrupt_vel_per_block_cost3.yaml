@@ -1,4 +1,4 @@
-# abrupt_vel at 60K (2 seeds, as a quick study), [mbcd, game_mbcd] under per_block, calibration off, new_cost 3, recall_cost 0, clip 10, shared_block 2, gate 1, delta 2 (issue 32: the replay's rank 75, the per-block "new" that sees a change of the reward alone), against `abrupt_vel --preset quick` under the preset's joint, calibrated detector.
+# abrupt_vel at 60K (2 seeds, as a quick study), [mbcd, game_mbcd] under per_block, calibration off, new_cost 3, recall_cost 0, clip 10, shared_block 2, gate 1, delta 2 (issue 32: the replay's rank 75, the quick preset's detector, pinned); figures in docs/RESULTS.md ("Detection").
 name: abrupt_vel_per_block_cost3
 scenario: abrupt_vel
 algorithms: [mbcd, game_mbcd]

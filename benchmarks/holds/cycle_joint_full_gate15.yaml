@@ -1,4 +1,4 @@
-# cycle at 60K, game_mbcd, the quick preset's detector, pinned (the gate replay's joint, calibrated one, rank 8 of the replay over gate and delta; issue 32): joint, calibration full, new_cost 5, recall_cost 5, clip 10, shared_block 1, gate 1.5.
+# cycle at 60K, game_mbcd, the gate replay's joint, calibrated variant (issue 32; rank 8 of the replay over gate and delta): joint, calibration full, new_cost 5, recall_cost 5, clip 10, shared_block 1, gate 1.5.
 name: cycle_joint_full_gate15
 scenario: cycle
 algorithms: [game_mbcd]

@@ -1,4 +1,4 @@
-# stationary at 30K (3 seeds), game_mbcd, under the quick preset's detector, pinned (the gate replay's joint, calibrated one, rank 8 of the replay over gate and delta; issue 32): joint, calibration full, new_cost 5, recall_cost 5, clip 10, shared_block 1, gate 1.5; figures in docs/RESULTS.md ("Detection").
+# stationary at 30K (3 seeds), game_mbcd, under the gate replay's joint, calibrated variant (issue 32; rank 8 of the replay over gate and delta): joint, calibration full, new_cost 5, recall_cost 5, clip 10, shared_block 1, gate 1.5; figures in docs/RESULTS.md ("Detection").
 name: stationary_joint_full_gate15
 scenario: stationary
 algorithms: [game_mbcd]
