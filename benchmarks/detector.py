@@ -206,7 +206,7 @@ def true_changes(truth: np.ndarray, z_oracle: np.ndarray, k_max: int) -> list[di
 def change_windows(traces: list[dict]) -> tuple[dict, np.ndarray, np.ndarray, list]:
     """Every true change's first PROMPT_STEPS + 1 trace steps (windows [N, PROMPT_STEPS + 1, ...]),
     the slot live before it, the hypothesis that handles it right (true_changes) and (run, change)
-    per window; a window past a trace's end repeats its last step."""
+    per window; a window past a trace's end repeats its last step. No change: no windows ({})."""
     rows, live, right, where = {k: [] for k in TRACE_FIELDS}, [], [], []
     for r, t in enumerate(traces):
         for i, ch in enumerate(true_changes(t["truth"], t["z"], t["active"].shape[-1])):
@@ -216,7 +216,8 @@ def change_windows(traces: list[dict]) -> tuple[dict, np.ndarray, np.ndarray, li
             live.append(int(t["z"][ch["step"]]))
             right.append(ch["right"])
             where.append((r, i))
-    return {k: np.stack(v) for k, v in rows.items()}, np.array(live), np.array(right), where
+    windows = {k: np.stack(v) for k, v in rows.items()} if where else {}
+    return windows, np.array(live, int), np.array(right, int), where
 
 
 @functools.partial(jax.jit, static_argnums=4)
@@ -366,8 +367,9 @@ def replay(out: str, grid: dict | None = None, log=print, name: str = "detector.
     log(f"[detector] {len(variants)} variants x {len(runs)} runs replayed in {time.perf_counter() - t0:.1f} s")
     k_max = stacked["active"].shape[-1]
     windows, live, right, where = change_windows(traces)
-    reach = np.asarray(evidence_within({k: jnp.asarray(v) for k, v in windows.items()}, jnp.asarray(live),
-                                       jnp.asarray(right), params, obs_dim)) > np.asarray(params.h)[:, None]
+    reach = (np.asarray(evidence_within({k: jnp.asarray(v) for k, v in windows.items()}, jnp.asarray(live),
+                                        jnp.asarray(right), params, obs_dim)) > np.asarray(params.h)[:, None]
+             if where else np.zeros((len(variants), 0), bool))
     scns = [scenario(f, s, meta["steps"]) for f, s in runs]
     kinds = {r: change_kinds(scn, traces[r]) for r, scn in enumerate(scns)}
     labels = [truth_labels(scn) for scn in scns]

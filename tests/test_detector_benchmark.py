@@ -235,3 +235,32 @@ def test_vary_and_ranks_parse_and_name_the_field_of_bad_input():
     with pytest.raises(ConfigError) as e:  # a value out of range: named before anything compiles
         detector.variant_params(CusumConfig(), {"disagreement_gate": -1.0})
     assert e.value.field == "cusum.disagreement_gate"
+
+
+def test_a_recording_without_changes_replays_to_false_alarms_alone(tmp_path):
+    """A stationary recording (no true change): the replay scores every alarm as false, here the 20
+    steps on which the live model loses 1000 nats (each crosses h alone), and tables it."""
+    from gmbcd_jax.config import to_dict
+    T, K, C = 1000, 3, len(detector.CALIBRATIONS)
+    cfg = make_config("game_mbcd", "tiny", {"total_steps": T, "cusum": {
+        "min_steps": 0, "disagreement_gate": 1e6, "density_floor": 0.0}})
+    loglik = np.tile(np.float32([-20.0, -1.0]), (T, K, C, 1))
+    loglik[300:320, 0, :, 0] = -1000.0
+    trace = {"loglik": loglik, "logvar": np.zeros((T, K, C, 2), np.float32),
+             "var": np.ones((T, K, C, 2), np.float32), "gap": np.zeros((T, K, C, K, 2), np.float32),
+             "disagreement": np.zeros((T, K), np.float32), "steps": np.full((T, K), 6000, np.int32),
+             "active": np.arange(K)[None].repeat(T, 0) == 0, "z": np.zeros(T, np.int32),
+             "truth": np.zeros(T, np.int32), "ret": np.zeros(1), "eval_return": np.zeros(1),
+             "eval_velocity": np.zeros(1)}
+    np.savez_compressed(tmp_path / "stationary_0.npz", **trace)
+    meta = {"algorithm": "game_mbcd", "preset": "tiny", "steps": T, "config": to_dict(cfg),
+            "runs": [["stationary", 0]], "device": "cpu"}
+    (tmp_path / "meta.json").write_text(json.dumps(meta))
+    res = detector.replay(str(tmp_path), {"new_shift": ("joint", "per_block")}, log=lambda *_: None)
+    assert res["changes"] == [] and len(res["rows"]) == 2
+    for row in res["rows"]:
+        assert row["changes"] == 0 and row["per_run"][0]["false_alarm_steps"] == list(range(300, 320))
+        assert row["false_alarms_per_60k_mean"] == 20 * 60000 / T
+    shown = [r["variant"] for r in detector.ranked(res)]
+    assert "| stationary | 1200.00, 1200 |" in detector.table(res, shown)
+    assert detector.per_change_table(res, shown).count("\n") == 1  # its head alone
