@@ -25,22 +25,21 @@ from gmbcd_jax.envs import schedules
 from gmbcd_jax.envs.halfcheetah import EnvConfig, EnvParams, NonStationaryHalfCheetah
 from gmbcd_jax.models.ensemble import combine, ensemble_apply, ensemble_init, model_targets
 from gmbcd_jax.models.training import make_fit
-from gmbcd_jax.validation import PRESETS, ConfigError, check_choice, check_number
+from gmbcd_jax.validation import PRESETS, ConfigError, check_choice, check_keys, check_number
 
 
-def env_params(values: dict) -> EnvParams:
-    """EnvParams of a context: DEFAULT_VALUES (healthy) with values' fields replaced."""
-    bad = set(values) - set(schedules.PARAM_NAMES)
-    if bad:
-        raise ConfigError("--context", sorted(bad)[0], f"must be one of {', '.join(schedules.PARAM_NAMES)}")
-    return EnvParams(**{k: jnp.float32(values.get(k, v)) for k, v in schedules.DEFAULT_VALUES.items()})
+def env_params(values: dict, where: str = "--context") -> EnvParams:
+    """EnvParams of a context: the healthy values with values' fields replaced, checked as a
+    scenario's context (names, ranges)."""
+    check_keys(f"{where}.", values, schedules.PARAM_NAMES)
+    return schedules.params_at(schedules.from_contexts([{**values, "duration": 1}], where), 0)[0]
 
 
 def transitions(context: dict, reference: dict, steps: int, episode_length: int, seed: int) -> dict:
     """Per transition of a uniform random policy in the reference context: Y under the reference
     (y [T, D]), under the context from the same (s, a) (y_context), and the reference's x velocity."""
     env = NonStationaryHalfCheetah(EnvConfig(physics="mujoco_c", episode_length=episode_length))
-    ref, ctx = env_params(reference), env_params(context)
+    ref, ctx = env_params(reference, "--reference"), env_params(context)
 
     def step(state, action):
         nxt, info = env.step(state, action, ref)
@@ -89,31 +88,37 @@ def separation(context: dict, reference: dict | None = None, steps: int = 3000, 
     t = transitions(context, reference or {}, steps, episode_length, seed)
     d = (t["y_context"] - t["y"]).astype(np.float64)
     spread = t["y"].astype(np.float64).std(0)
-    kl_at_spread = float(np.mean(np.sum(d ** 2 / (2 * spread ** 2), axis=-1)))  # f = 1
+    kl_at_spread = nats_per_step(d, spread)  # f = 1
     return {"context": context, "reference": reference or {}, "steps": steps,
             "mean_abs_d": np.abs(d).mean(0).tolist(), "mean_d": d.mean(0).tolist(), "spread": spread.tolist(),
             "f_needed": float(np.sqrt(kl_at_spread * within / h)), "h": h, "within": within,
             **({} if preset is None else _with_model(d, model_std(preset, t, seed), h))}
 
 
+def nats_per_step(d: np.ndarray, std: np.ndarray) -> float:
+    """Mean over transitions of the KL between two Gaussians of one std whose means differ by d,
+    sum_d d^2 / (2 std^2) (gaussian_kl's value, in float64 numpy)."""
+    return float(np.mean(np.sum(d ** 2 / (2 * np.asarray(std, np.float64) ** 2), axis=-1)))
+
+
 def _with_model(d: np.ndarray, std: np.ndarray, h: float) -> dict:
     """The fitted model's std and, were its mean exact, the nats a step the change gives and the
     steps to gather h."""
-    kl = float(np.mean(np.sum(d ** 2 / (2 * std.astype(np.float64) ** 2), axis=-1)))
+    kl = nats_per_step(d, std)
     return {"model_std": std.tolist(), "model_nats_per_step": kl,
             "model_steps_to_h": int(np.ceil(h / kl)) if kl else None}
 
 
-def parse_context(text: str) -> dict:
+def parse_context(text: str, where: str = "--context") -> dict:
     """"wind=-4,leg_factor=0" -> {"wind": -4.0, "leg_factor": 0.0}; an error names the item."""
     out = {}
     for item in filter(None, text.split(",")):
-        name, sep, value = item.partition("=")
+        name, _, value = item.partition("=")  # no "=": value "", not a number
         try:
-            out[name.strip()] = float(value if sep else "no value")
+            out[name.strip()] = float(value)
         except ValueError:
-            raise ConfigError("--context", item, "want NAME=NUMBER") from None
-    env_params(out)  # names checked before anything compiles
+            raise ConfigError(where, item, "want NAME=NUMBER") from None
+    env_params(out, where)  # names and ranges checked before anything compiles
     return out
 
 
@@ -128,7 +133,7 @@ def main(argv=None) -> None:
     ap.add_argument("--preset", default=None, help="also fit this preset's ensemble on the reference "
                     "transitions and table its predictive std")
     a = ap.parse_args(argv)
-    ctx, ref = parse_context(a.context), parse_context(a.reference)
+    ctx, ref = parse_context(a.context), parse_context(a.reference, "--reference")
     r = separation(ctx, ref, a.steps, seed=a.seed, h=a.h, within=a.within, preset=a.preset)
     names = [f"d_obs{i}" for i in range(len(r["spread"]) - 1)] + ["r"]
     std = r.get("model_std") or [float("nan")] * len(names)

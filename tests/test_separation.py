@@ -32,6 +32,8 @@ def test_a_headwind_slows_the_cheetah_and_bad_input_names_the_field():
         separation.parse_context("gust=-4")
     with pytest.raises(ConfigError, match="NAME=NUMBER"):
         separation.parse_context("wind")
+    with pytest.raises(ConfigError, match=r"--reference\[0\]\.leg_factor"):  # a scenario's ranges
+        separation.parse_context("leg_factor=2", "--reference")
     assert separation.parse_context("wind=-4,leg_factor=0") == {"wind": -4.0, "leg_factor": 0.0}
 
 
