@@ -208,6 +208,9 @@ ALGORITHM_DEFAULTS: dict[str, dict] = {
 UNUSED_SECTIONS = {"game_mbcd": (), "mbcd": (), "pal": ("cusum",), "sac": ("model", "fit", "cusum", "m2ac")}
 
 PRESET_DEFAULTS: dict[str, dict] = {
+    # Appendix B's sizes and the public code's detector (the joint "new": in the closed loop at
+    # these sizes it raises fewer false alarms than the per-block one and learns better,
+    # docs/RESULTS.md "Detection").
     "thesis": {},
     # CPU-sized: the full schedule of a thesis study, 3 algorithms x 2 seeds, in minutes. The
     # thesis's SAC (its updates are most of a run's CPU time), SB3's 5000 random steps before the
@@ -221,15 +224,17 @@ PRESET_DEFAULTS: dict[str, dict] = {
               "sac": {"hidden": [256, 256], "batch_size": 256},
               "schedule": {"d_sub_size": 2048, "sim_capacity": 100000, "random_steps": 5000},
               # Its small models spread more (median 0.62) and are less sure than the public
-              # code's, whose gate (0.5) and floor (1e-8) then detect nothing. The order-keeping
+              # code's, whose gate (0.5) and floor (1e-8) then detect nothing, and their reward
+              # spread is such that the joint "new" misses a change of the reward alone (the
+              # target velocity's jump): the per-block "new" sees it. The order-keeping
               # clip with a reference value on "new" and shared_block as in the recall test; the
               # replay ranks variants with fewer false alarms first; of the six run in the closed
               # loop, none detects at least as well and learns as well for both algorithms on
               # every quick study: the gate at 2 misses mbcd's leg drift, the joint "new" at gate
               # 1.5 the target velocity's jump (docs/RESULTS.md, "Detection").
-              "cusum": {"dataset_capacity": 60000, "k_max": 4, "disagreement_gate": 1.0,
-                        "density_floor": 1e-30, "llr_clip": 10.0, "new_cost": 3.0,
-                        "shared_block": 2.0}},
+              "cusum": {"new_shift": "per_block", "dataset_capacity": 60000, "k_max": 4,
+                        "disagreement_gate": 1.0, "density_floor": 1e-30, "llr_clip": 10.0,
+                        "new_cost": 3.0, "shared_block": 2.0}},
     # Test-sized: seconds per few thousand steps. MuJoCo's C engine steps the physics: the same
     # model, compiled in a third of MJX's time on a CPU (tests that check MJX set env.physics).
     "tiny": {"env": {"episode_length": 100, "physics": "mujoco_c"},
@@ -241,7 +246,7 @@ PRESET_DEFAULTS: dict[str, dict] = {
              "schedule": {"f_bounds": [], "f_values": [100], "eta_bounds": [], "eta_values": [0.2],
                           "rollout_start": 200, "d_sub_size": 256, "sim_capacity": 1000,
                           "learning_starts": 100, "random_steps": 100, "horizon_ramp": [200, 400]},
-             "cusum": {"dataset_capacity": 2000, "k_max": 3, "min_steps": 200}},
+             "cusum": {"new_shift": "per_block", "dataset_capacity": 2000, "k_max": 3, "min_steps": 200}},
 }
 
 

@@ -93,6 +93,10 @@ def test_presets_resolve_for_every_algorithm():
     assert (s.new_context_steps, s.train_on_recall) == (5000, False)
     assert (mbcd.schedule.new_context_steps, mbcd.schedule.train_on_recall) == (0, True)
     assert (thesis.sac.alpha_loss, thesis.env.ctrl_cost_on) == ("log_alpha", "applied")
+    # the detector's "new" hypothesis: the public code's joint shift at the thesis preset (for both
+    # detecting algorithms), per output block at the quick and tiny presets (docs/RESULTS.md)
+    assert {(a, p): make_config(a, p).cusum.new_shift for a in ("game_mbcd", "mbcd") for p in PRESETS} == {
+        (a, p): "joint" if p == "thesis" else "per_block" for a in ("game_mbcd", "mbcd") for p in PRESETS}
     # the quick preset: every model-based algorithm's SAC on real data at one step per env step,
     # a fifth after 40K (its F still the algorithm's, x4); the thesis preset keeps its own
     for algo in ("game_mbcd", "mbcd", "pal"):

@@ -161,7 +161,7 @@ def _np_floored(log_p, floor=1e-8):
     return np.log(np.exp(log_p) + floor)
 
 
-def _np_new(y, mu, var, delta=2.0, new_mode="std", new_shift="per_block"):
+def _np_new(y, mu, var, delta=2.0, new_mode="std", new_shift="joint"):
     """log p_new: per hypothesis, the Gaussian centred delta * scale from Y on the outputs it shifts
     (joint: all; per_block: s' - s, r, both) and the live one on the others; mixed uniformly."""
     scale = np.sqrt(var) if new_mode == "std" else var

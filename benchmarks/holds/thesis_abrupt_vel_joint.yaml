@@ -1,4 +1,4 @@
-# abrupt_vel (1.5 -> 3 m/s at 30K, a change of the reward alone) at the thesis preset, game_mbcd, 2 seeds, host physics, under the public code's statistic (the joint "new"; the thesis preset's other values; issue 32, benchmarks/holds/detector_thesis_closed.tsv).
+# abrupt_vel (1.5 -> 3 m/s at 30K, a change of the reward alone) at the thesis preset, game_mbcd, 2 seeds, host physics, under the thesis preset's detector (the public code's statistic, the joint "new"; issue 32, benchmarks/holds/detector_thesis_closed.tsv).
 name: thesis_abrupt_vel_joint
 scenario: abrupt_vel
 algorithms: [game_mbcd]

@@ -63,7 +63,7 @@ class CusumConfig:
       reward alone (1 of D = 18 outputs) only counts beyond about 7.4 predicted stds. "per_block":
       a uniform mixture of three hypotheses, the dynamics block s' - s shifted, the reward r
       shifted, or both, the unshifted outputs under the live model; a reward change then counts
-      beyond delta stds.
+      beyond delta stds (the quick and tiny presets' choice: their reward heads spread widely).
     calibration: how each context's predicted variance is scaled by its CUSUM ensemble's holdout
       calibration (EnsembleState.calibration, per output) before any likelihood: "off" (public
       code), "inflate" (by the calibration where it is above 1: never sharpened) or "full".
@@ -99,7 +99,7 @@ class CusumConfig:
     h: float = 100.0
     delta: float = 2.0
     new_mode: str = "std"
-    new_shift: str = "per_block"
+    new_shift: str = "joint"
     calibration: str = "off"
     new_cost: float = 0.0
     recall_cost: float = 0.0
