@@ -109,7 +109,8 @@ def test_every_output_is_written_with_its_keys(written):
     keys = {"n_seeds", "has_detector", "mean_return_per_context", "pre_change_level", "drop",
             "recovery_steps", "final_return", "auc", "detection_delay", "new_at_detection", "handled_right",
             "handled_right_share",
-            "false_alarms", "drift_switches", "full_refusals", "contexts_created", "loglik_slope"}
+            "false_alarms", "switches_after_detection", "drift_switches", "full_refusals", "contexts_created",
+            "loglik_slope"}
     for a in s["algorithms"].values():
         assert keys <= set(a)
         assert len(a["mean_return_per_context"]) == 4 and len(a["drop"]) == 3
@@ -172,8 +173,9 @@ def test_detection_metrics_match_hand_count(written):
         o = 10 * seed
         assert got["detection_delay"] == [150.0 + o, 600.0 + o, 100.0 + o]
         assert got["new_at_detection"] == [1.0, 1.0, 0.0]
-        counts = [got[k] for k in ("n_switches", "false_alarms", "drift_switches", "full_refusals")]
-        assert counts == [8, 3, 1, 1]
+        counts = [got[k] for k in ("n_switches", "false_alarms", "switches_after_detection",
+                                   "drift_switches", "full_refusals")]
+        assert counts == [8, 3, 1, 1, 1]  # after detection: the switch at 2400 + o
         assert got["contexts_created"] == 5
     g, p = s["algorithms"]["game_mbcd"], s["algorithms"]["pal"]
     assert g["detection_delay"][0]["mean"] == pytest.approx(165.0)
@@ -198,13 +200,21 @@ def test_right_context_on_first_visits_and_revisits(written):
             (2300, 1, 0, False),  # A revisit, context 0 recalled after 300 steps: right, late
             (3050, 0, 1, False),  # C first visit, B's context recalled: wrong
             (4050, 1, 2, True),   # B revisit, a new context: wrong
-            (4500, 2, 1, False)]  # within the window after 4000; A (5000) is never detected
+            (4500, 2, 1, False)]  # 500 after 4000: past the window (500); A (5000) is never detected
     ev = pd.DataFrame(rows, columns=["step", "source", "target", "was_new"]).assign(full=False)
     ep = pd.DataFrame({"t_end": np.arange(100, 6001, 100), "return": 0.0, "n_contexts": 3})
     got = analysis.run_metrics(ep, ev, cycle, window=500)
     np.testing.assert_allclose(got["detection_delay"], [100, 300, 50, 50, np.nan])
     assert got["handled_right"] == [1.0, 0.0, 0.0, 0.0, 0.0]
     assert got["handled_right_share"] == pytest.approx(1 / 5)
+    assert (got["false_alarms"], got["switches_after_detection"]) == (1, 0)  # 4500: the window's end
+    # a recall that does not hold: A's revisit recalled at 2100, then three flips to B and back
+    # inside the window (none a false alarm), and one past it (a false alarm)
+    flips = pd.DataFrame([(1100, 0, 1, True), (2100, 1, 0, False), (2200, 0, 1, False), (2250, 1, 0, False),
+                          (2300, 0, 1, False), (2600, 1, 0, False)],
+                         columns=["step", "source", "target", "was_new"]).assign(full=False)
+    got = analysis.run_metrics(ep, flips, cycle, window=500)
+    assert (got["false_alarms"], got["switches_after_detection"], got["handled_right"][1]) == (1, 3, 1.0)
     right = [analysis.right_context(c, i, ev["target"].to_numpy(), ev["was_new"].to_numpy(), {0: 0, 1: 1, 2: 1}, cycle)
              for c, i in zip(analysis.change_points(cycle), (0, 1, 2, 3, -1))]
     assert right == [1.0, 1.0, 0.0, 0.0, 0.0]  # the recall after 300 steps is right, but late

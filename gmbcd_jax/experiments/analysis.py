@@ -78,6 +78,10 @@ DEFINITIONS = {
                     "a drift interval it is a drift switch; any other switch (before the first "
                     "change, or later than the window outside drifts) "
                     "is a false alarm.",
+    "switches after detection": "switches attributed to a change that are not its detecting "
+                                "switch (less than window = {window} steps after it): a recall "
+                                "that does not hold, or a detection corrected; 0 when every "
+                                "detection holds until the window ends.",
     "learning after detection": "SAC updates and rollout calls of the episodes ending in the "
                                 "{after} steps after a change's detecting switch (episode "
                                 "granularity); not detected: none counted.",
@@ -255,7 +259,10 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
     changes = change_points(contexts)
     per_change = [drop_and_recovery(t_end, ret, c["step"], c["post_end"], k, n_post) for c in changes]
     detections = [detection_delay(ev_step, ev_target, is_switch, c["step"], c["post_end"]) for c in changes]
-    kinds = classify_switches(ev_step, changes, contexts, window, [d[1] for d in detections])[is_switch]
+    detecting = [d[1] for d in detections]
+    kinds = classify_switches(ev_step, changes, contexts, window, detecting)
+    after = is_switch & (kinds == "change") & ~np.isin(np.arange(len(ev_step)), detecting)
+    kinds = kinds[is_switch]
     slots = slot_truths(ev_step, ev_target, was_new, contexts)
     handled = [right_context(c, d[1], ev_target, was_new, slots, contexts) * (d[0] <= PROMPT_STEPS)
                if detector else math.nan for c, d in zip(changes, detections)]
@@ -284,6 +291,7 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
         "handled_right_share": float(np.mean(scored)) if scored else math.nan,
         "n_switches": int(is_switch.sum()),
         "false_alarms": int(np.sum(kinds == "false_alarm")),
+        "switches_after_detection": int(after.sum()),
         "drift_switches": int(np.sum(kinds == "drift")),
         "full_refusals": int(np.sum(ev["full"].to_numpy(bool) & ~is_switch)),
         "contexts_created": int(ep["n_contexts"].max()),
@@ -451,12 +459,13 @@ def markdown(summary: Mapping[str, Any]) -> str:
                                  + format_stat(s["rollouts_after_detection"][j], s["n_seeds"], 0)]
                    if s["has_detector"] else [na] * 4)
     per_alg("Detection: false alarms and contexts created",
-            ["false alarms", "drift switches", "full refusals", "abrupt changes handled right",
-             "contexts created / true distinct"],
+            ["false alarms", "switches after detection", "drift switches", "full refusals",
+             "abrupt changes handled right", "contexts created / true distinct"],
             lambda s: ([format_stat(s[key], s["n_seeds"], digits)
-                        for key, digits in (("false_alarms", 1), ("drift_switches", 1), ("full_refusals", 1),
+                        for key, digits in (("false_alarms", 1), ("switches_after_detection", 1),
+                                            ("drift_switches", 1), ("full_refusals", 1),
                                             ("handled_right_share", 2))]
-                       if s["has_detector"] else [na] * 4) +
+                       if s["has_detector"] else [na] * 5) +
             [f"{format_stat(s['contexts_created'], s['n_seeds'])} / {summary['true_distinct_contexts']}"])
     if any("loglik_slope" in s for s in algs.values()):
         per_alg("Rollout-model log-likelihood during the drift (Figure 4)", ["slope per 1000 steps"],
