@@ -233,13 +233,15 @@ def right_context(change: Mapping[str, Any], event: int, ev_target: np.ndarray, 
 def classify_switches(ev_step: np.ndarray, changes: Sequence[Mapping[str, Any]],
                       contexts: Sequence[Mapping[str, Any]], window: int,
                       detecting: Sequence[int] = ()) -> np.ndarray:
-    """Per event: 'change' (a detecting event, or within `window` after the latest change),
-    'drift' (else inside a drift) or 'false_alarm'."""
+    """Per event: 'detection' (a detecting event), 'change' (else within `window` after the latest
+    change), 'drift' (else inside a drift) or 'false_alarm'."""
     steps = np.array([c["step"] for c in changes], dtype=np.int64)
     out = np.full(len(ev_step), "false_alarm", dtype=object)
     for i, s in enumerate(ev_step):
         latest = steps[steps <= s]
-        if i in detecting or (latest.size and s - latest[-1] < window):
+        if i in detecting:
+            out[i] = "detection"
+        elif latest.size and s - latest[-1] < window:
             out[i] = "change"
         elif any(c["type"] == "drift" and c["start"] <= s < c["end"] for c in contexts):
             out[i] = "drift"
@@ -259,10 +261,7 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
     changes = change_points(contexts)
     per_change = [drop_and_recovery(t_end, ret, c["step"], c["post_end"], k, n_post) for c in changes]
     detections = [detection_delay(ev_step, ev_target, is_switch, c["step"], c["post_end"]) for c in changes]
-    detecting = [d[1] for d in detections]
-    kinds = classify_switches(ev_step, changes, contexts, window, detecting)
-    after = is_switch & (kinds == "change") & ~np.isin(np.arange(len(ev_step)), detecting)
-    kinds = kinds[is_switch]
+    kinds = classify_switches(ev_step, changes, contexts, window, [d[1] for d in detections])[is_switch]
     slots = slot_truths(ev_step, ev_target, was_new, contexts)
     handled = [right_context(c, d[1], ev_target, was_new, slots, contexts) * (d[0] <= PROMPT_STEPS)
                if detector else math.nan for c, d in zip(changes, detections)]
@@ -291,7 +290,7 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
         "handled_right_share": float(np.mean(scored)) if scored else math.nan,
         "n_switches": int(is_switch.sum()),
         "false_alarms": int(np.sum(kinds == "false_alarm")),
-        "switches_after_detection": int(after.sum()),
+        "switches_after_detection": int(np.sum(kinds == "change")),
         "drift_switches": int(np.sum(kinds == "drift")),
         "full_refusals": int(np.sum(ev["full"].to_numpy(bool) & ~is_switch)),
         "contexts_created": int(ep["n_contexts"].max()),
