@@ -65,7 +65,8 @@ def write_results(d, with_loglik=True):
             ret = returns(s, 0.0 if alg == "game_mbcd" else -20.0)
             for e in EPISODES:
                 ep.append({"algorithm": alg, "seed": s, "episode": e, "t_end": T_END[e], "return": ret[e],
-                           "mean_abs_vel_err": 0.5, "max_W": 1.0, "n_contexts": n_ctx[e], "n_switches": 0,
+                           "mean_abs_vel_err": 0.5, "max_W": 1.0, "n_contexts": n_ctx[e],
+                           "n_switches": sum(T_END[e] - L <= r[0] < T_END[e] for r in rows),
                            "nonfinite": int(alg == "pal" and e == 3)})
             sw = [r for r in rows if r[1] != r[2]]
             for t in blocks:
@@ -220,6 +221,43 @@ def test_right_context_on_first_visits_and_revisits(written):
     assert right == [1.0, 1.0, 0.0, 0.0, 0.0]  # the recall after 300 steps is right, but late
     assert analysis.slot_truths(ev["step"].to_numpy(), ev["target"].to_numpy(), ev["was_new"].to_numpy(),
                                 cycle) == {0: 0, 1: 1, 2: 1}
+
+
+def test_revisits_follow_a_recycled_slot_and_unreached_changes_are_not_judged():
+    # truth ids A B A B C; k_max 2 under recycle_lru: C reuses slot 0, which held A until then
+    abab = analysis.true_contexts({"contexts": [
+        dict(type="stationary", duration=1000, start=1000 * i, truth_id=t) for i, t in enumerate((0, 1, 0, 1, 2))]})
+    rows = [(1100, 0, 1, True), (2100, 1, 0, False), (3100, 0, 1, False), (4100, 1, 0, True)]
+    ev = pd.DataFrame(rows, columns=["step", "source", "target", "was_new"]).assign(full=False)
+    ep = pd.DataFrame({"t_end": np.arange(100, 5001, 100), "return": 0.0, "n_contexts": 2})
+    got = analysis.run_metrics(ep, ev, abab, window=500)
+    assert got["handled_right"] == [1.0, 1.0, 1.0, 1.0]  # A's revisit at 2000 recalled slot 0 while A's
+    args = ev["step"].to_numpy(), ev["target"].to_numpy(), ev["was_new"].to_numpy(), abab
+    assert analysis.slot_truths(*args, 1) == {0: 0, 1: 1} and analysis.slot_truths(*args) == {0: 2, 1: 1}
+    # a run cut at 3150: the change at 3000 is 150 steps old, the one at 4000 unreached
+    cut = analysis.run_metrics(ep[ep["t_end"] <= 3150], ev[ev["step"] < 3150], abab, window=500)
+    assert cut["handled_right"][:2] == [1.0, 1.0] and all(math.isnan(h) for h in cut["handled_right"][2:])
+    assert cut["handled_right_share"] == 1.0
+    assert analysis.run_metrics(ep[ep["t_end"] <= 3200], ev, abab, window=500)["handled_right"][2] == 1.0
+
+
+def test_events_past_max_events_are_reported(written, tmp_path):
+    d, _ = written
+    assert all(r["events_not_stored"] == 0 for r in json.loads((d / "summary.json").read_text())
+               ["per_seed"]["game_mbcd"].values())
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    for f in d.glob("*.csv"):
+        (cut / f.name).write_bytes(f.read_bytes())
+    (cut / "experiment.json").write_bytes((d / "experiment.json").read_bytes())
+    ev = pd.read_csv(cut / "events.csv")
+    last = ev.index[(ev["algorithm"] == "game_mbcd") & (ev["seed"] == 1)][-1]
+    ev.drop(index=last).to_csv(cut / "events.csv", index=False)  # seed 1's false alarm at 5810 lost
+    s = analysis.summarize(cut)
+    assert s["per_seed"]["game_mbcd"]["1"]["events_not_stored"] == 1
+    assert s["per_seed"]["game_mbcd"]["1"]["false_alarms"] == 2  # the stored ones: 3 - 1
+    assert "**Events not stored** (logged past max_events): game_mbcd seed 1 1;" in analysis.markdown(s)
+    assert "Events not stored" not in (d / "summary.md").read_text()
 
 
 def test_window_and_loglik_slope(written, tmp_path):

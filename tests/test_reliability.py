@@ -382,3 +382,23 @@ def test_chunk_sizes_cover_every_episode_once(start, total, size, want):
     """Every episode from start to total in one chunk, none longer than size (the runner's and the
     detector benchmark's record loop)."""
     assert runner.chunk_sizes(start, total, size) == want
+
+
+def test_a_full_library_and_events_past_max_events_are_each_said_once_per_run(capsys):
+    """Two runs of a batch: run 0 refused a new context at step 700 and logged 5 events where
+    max_events keeps 4; run 1 neither. Each warning names run 0's seed, once over two chunks."""
+    from types import SimpleNamespace
+    from gmbcd_jax.trainer.train import EventLog
+    cfg = make_config("game_mbcd", "tiny", {"max_events": 4})
+    ev = EventLog(step=np.array([[100, 300, 700, 800], [0, 0, 0, 0]]), source=np.zeros((2, 4), int),
+                  target=np.zeros((2, 4), int), was_new=np.zeros((2, 4), bool),
+                  full=np.array([[False, False, True, False], [False] * 4]), n=np.array([5, 0]))
+    state = SimpleNamespace(events=ev, lib=SimpleNamespace(n_full_events=np.array([1, 0])))
+    full, lost = set(), set()
+    for _ in range(2):
+        full = runner._warn_full_library(state, [7, 8], cfg, "game_mbcd", full)
+        lost = runner._warn_events_lost(state, [7, 8], cfg, "game_mbcd", lost)
+    out = capsys.readouterr().out.splitlines()
+    assert (full, lost) == ({0}, {0}) and len(out) == 2
+    assert "seed 7: the context library is full" in out[0] and "detected at step 700" in out[0]
+    assert "seed 7: more than max_events = 4 detection events" in out[1]

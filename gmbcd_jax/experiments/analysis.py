@@ -68,16 +68,23 @@ DEFINITIONS = {
                        "the drift means). 'new at detection': share of seeds whose detecting "
                        "switch created a context (a recall of a recurring context should not).",
     "handled right": "per abrupt change, 1 if it is detected at most {prompt} steps after it by a "
-                     "switch to the right context, else 0 (other changes: undefined); right: a new "
+                     "switch to the right context, else 0 (other changes, and changes the run did "
+                     "not reach {prompt} steps past or to their end: undefined); right: a new "
                      "context on the first visit of the post-change truth id, on a revisit the "
                      "detected context created while that truth id held (context 0: the first true "
-                     "context's). Per run, 'share': its mean over the run's abrupt changes.",
+                     "context's; a context whose slot a later new context reuses, "
+                     "cusum.full_library = recycle_lru, until then). Per run, 'share': its mean over "
+                     "the run's abrupt changes.",
     "false alarms": "switches not attributable to a true change: a switch is attributed to a "
                     "change when it is that change's detecting switch or falls less than window = "
                     "{window} steps after the latest change at or before it; otherwise, inside "
                     "a drift interval it is a drift switch; any other switch (before the first "
                     "change, or later than the window outside drifts) "
                     "is a false alarm.",
+    "events not stored": "events (switches and full-library refusals) a run logged past "
+                         "max_events, which events.csv does not hold (the n_switches sum of "
+                         "episodes.csv minus its rows): every detection figure counts only the "
+                         "stored ones.",
     "switches after detection": "switches attributed to a change that are not its detecting "
                                 "switch (less than window = {window} steps after it): a recall "
                                 "that does not hold, or a detection corrected; 0 when every "
@@ -207,10 +214,12 @@ def detection_delay(ev_step: np.ndarray, ev_target: np.ndarray, is_switch: np.nd
 
 
 def slot_truths(ev_step: np.ndarray, ev_target: np.ndarray, was_new: np.ndarray,
-                contexts: Sequence[Mapping[str, Any]]) -> dict[int, int]:
-    """Per detected context, the truth id holding when it was created (context 0: the first's)."""
+                contexts: Sequence[Mapping[str, Any]], upto: int | None = None) -> dict[int, int]:
+    """Per detected context, the truth id holding when it was created (context 0: the first's),
+    by the events before index `upto` (all by default): a slot reused by a later new context
+    (cusum.full_library = recycle_lru) belongs to it only from then on."""
     out = {0: int(contexts[0]["truth_id"])}
-    for i in np.flatnonzero(was_new):
+    for i in np.flatnonzero(was_new[:upto]):
         out[int(ev_target[i])] = int(contexts[int(context_at(ev_step[i], contexts))]["truth_id"])
     return out
 
@@ -262,9 +271,10 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
     per_change = [drop_and_recovery(t_end, ret, c["step"], c["post_end"], k, n_post) for c in changes]
     detections = [detection_delay(ev_step, ev_target, is_switch, c["step"], c["post_end"]) for c in changes]
     kinds = classify_switches(ev_step, changes, contexts, window, [d[1] for d in detections])[is_switch]
-    slots = slot_truths(ev_step, ev_target, was_new, contexts)
-    handled = [right_context(c, d[1], ev_target, was_new, slots, contexts) * (d[0] <= PROMPT_STEPS)
-               if detector else math.nan for c, d in zip(changes, detections)]
+    reached = [t_end.size and t_end[-1] >= min(c["step"] + PROMPT_STEPS, c["post_end"]) for c in changes]
+    handled = [right_context(c, d[1], ev_target, was_new, slot_truths(ev_step, ev_target, was_new, contexts, d[1]),
+                             contexts) * (d[0] <= PROMPT_STEPS)
+               if detector and r else math.nan for c, d, r in zip(changes, detections, reached)]
     scored = [h for h in handled if not math.isnan(h)]  # the changes right_context scores
     ev_ret, ev_vel = (ep[c].to_numpy(np.float64) if c in ep.columns else np.full(len(ep), np.nan)
                       for c in ("eval_return", "eval_velocity"))
@@ -295,6 +305,8 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
         "full_refusals": int(np.sum(ev["full"].to_numpy(bool) & ~is_switch)),
         "contexts_created": int(ep["n_contexts"].max()),
     }
+    if "n_switches" in ep.columns:  # events the run logged (switches and refusals) past max_events
+        out["events_not_stored"] = int(ep["n_switches"].sum()) - len(ev)
     if "nonfinite" in ep.columns:
         out["nonfinite_episodes"] = int(np.sum(ep["nonfinite"].to_numpy() > 0))
     return out
@@ -414,6 +426,12 @@ def markdown(summary: Mapping[str, Any]) -> str:
     if short:
         lines += [f"**Incomplete runs** (steps reached by every seed): {', '.join(short)} of "
                   f"{summary['steps']}; the figures below cover only those steps.", ""]
+
+    lost = [f"{a} seed {seed} {r['events_not_stored']}" for a, runs in summary.get("per_seed", {}).items()
+            for seed, r in runs.items() if r.get("events_not_stored")]
+    if lost:
+        lines += [f"**Events not stored** (logged past max_events): {', '.join(lost)}; the detection "
+                  "figures below count only the stored ones (raise max_events).", ""]
 
     def section(title, header, rows):
         lines.extend([f"## {title}", ""] + _table(header, rows) + [""])

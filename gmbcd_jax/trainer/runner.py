@@ -183,7 +183,7 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
     total, ep_len, n_runs = cfg.n_episodes, cfg.episode_length, len(batch.seeds)
     bar = tqdm(total=cfg.total_steps, initial=start * ep_len, unit="step", disable=not progress,
                desc=f"{label} x{n_runs}", dynamic_ncols=True)
-    episode, full_warned = start, set()
+    episode, full_warned, lost_warned = start, set(), set()
     timing = TimingLog(os.path.join(out_dir, "timing.csv"), n_runs, ep_len, fresh=start == 0)
     try:
         for n in chunk_sizes(start, total, cfg.chunk_episodes)[:max_chunks]:
@@ -194,6 +194,7 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
             writer.append(metrics, state)  # padded runs are past len(seeds) and not written
             _raise_on_fault(metrics, batch.seeds, ep_len, label, ckpt)
             full_warned = _warn_full_library(state, batch.seeds, cfg, label, full_warned)
+            lost_warned = _warn_events_lost(state, batch.seeds, cfg, label, lost_warned)
             episode += n
             ckpt.save(episode, state)
             timing.append(episode, elapsed)
@@ -217,6 +218,19 @@ def _warn_full_library(state: RunState, seeds, cfg, label: str, warned: set) -> 
                   f"(cusum.k_max = {cfg.cusum.k_max}); a new context detected at step "
                   f"{at[0] if at else '?'} was refused and the live one kept (cusum.full_library = "
                   f"{cfg.cusum.full_library!r}; 'recycle_lru' reuses the least recently used slot)")
+            warned = warned | {int(r)}
+    return warned
+
+
+def _warn_events_lost(state: RunState, seeds, cfg, label: str, warned: set) -> set:
+    """Says once per run when it has logged more detection events than max_events keeps (the
+    later ones are counted in episodes.csv's n_switches, not stored in events.csv)."""
+    n = np.asarray(state.events.n)[:len(seeds)]
+    for r in np.flatnonzero(n > cfg.max_events):
+        if r not in warned:
+            print(f"[gmbcd_jax] warning: {label} seed {seeds[r]}: more than max_events = "
+                  f"{cfg.max_events} detection events; the later ones are not stored in events.csv "
+                  f"(summary.md counts them as events not stored; raise max_events)")
             warned = warned | {int(r)}
     return warned
 
