@@ -182,6 +182,9 @@ class Config:
         if self.schedule.d_sub_size > self.cusum.dataset_capacity:
             raise ConfigError("schedule.d_sub_size", self.schedule.d_sub_size,
                               f"must be <= cusum.dataset_capacity ({self.cusum.dataset_capacity})")
+        if self.schedule.learning_starts > self.cusum.dataset_capacity:  # a context could never hold it
+            raise ConfigError("schedule.learning_starts", self.schedule.learning_starts,
+                              f"must be <= cusum.dataset_capacity ({self.cusum.dataset_capacity})")
         return self
 
 

@@ -21,6 +21,7 @@ BAD = [
     ({"cusum": {"new_mode": "sigma"}}, "cusum.new_mode", "std"),
     ({"cusum": {"full_library": "crash"}}, "cusum.full_library", "recycle_lru"),
     ({"schedule": {"d_sub_size": 200000}}, "schedule.d_sub_size", "dataset_capacity"),
+    ({"schedule": {"learning_starts": 200000}}, "schedule.learning_starts", "dataset_capacity"),
     ({"schedule": {"f_values": [10, 100]}}, "schedule.f_values", "one value more"),
     ({"schedule": {"f_bounds": [5000, 250, 1], "f_values": [1, 2, 3, 4]}}, "schedule.f_bounds", "increasing"),
     ({"schedule": {"real_ratio": 2.0}}, "schedule.real_ratio", "[0, 1]"),

@@ -321,7 +321,7 @@ def test_new_context_then_recall_known_bit_for_bit():
     m = models()
     params = BASE.params()
     lib = make_library()
-    lib1, ev = run_stream(lib, stream_from(m["B"], 6, 8), m["fresh"], 0, params)
+    lib1, ev = run_stream(lib, stream_from(m["B"], 6, 8), m["fresh"], 100, params)  # context 0 live since 0
     sw = np.asarray(ev.switched)
     assert sw.sum() == 1
     i = int(np.argmax(sw))
@@ -337,9 +337,9 @@ def test_new_context_then_recall_known_bit_for_bit():
     lib2 = set_live_slot(lib1, live_slot(lib1).replace(cusum_model=m["B"], steps=jnp.int32(100)))
     saved = jax.device_get(slot_of(lib2, 0))
     back = stream_from(m["A"], 8, 2)  # the floor bounds a step's evidence: two steps cross h = 20
-    lib3, e = step(lib2, first(back), m["fresh"], 50, params)
+    lib3, e = step(lib2, first(back), m["fresh"], 150, params)
     assert not e.switched
-    lib3, e = step(lib3, jax.tree.map(lambda x: x[1], back), m["fresh"], 51, params)
+    lib3, e = step(lib3, jax.tree.map(lambda x: x[1], back), m["fresh"], 151, params)
     assert e.switched and not e.was_new and e.target == 0
     assert lib3.z == 0 and lib3.n_recalls == 1 and lib3.n_new == 1 and lib3.n_contexts == 2
     assert tree_equal(slot_of(lib3, 0), saved)  # parameters, agent, dataset, counters
@@ -426,13 +426,16 @@ def test_disagreement_gate():
 
 
 def test_n_drop_is_traced_and_applied_to_old_context():
+    """n_drop rows leave the old context, at most those it recorded since it became live (at
+    step 0 here, one a step): a switch at step 2 drops 2 of them, not the older rows."""
     lib = make_library()
     fresh = models()["fresh"]
-    n_drop = jnp.array([0, 3, 1000], jnp.int32)
-    out = jax.jit(jax.vmap(lambda n: switch_context(lib, jnp.int32(3), fresh, 1,
-                                                    BASE.params().replace(n_drop=n))))(n_drop)
-    np.testing.assert_array_equal(out.slots.data.count[:, 0], [PREFILL, PREFILL - 3, 0])
-    np.testing.assert_array_equal(out.slots.data.ptr[:, 0], [PREFILL, PREFILL - 3, 0])
+    n_drop = jnp.array([0, 3, 1000, 3], jnp.int32)
+    t = jnp.array([1000, 1000, 1000, 2], jnp.int32)
+    out = jax.jit(jax.vmap(lambda n, t: switch_context(lib, jnp.int32(3), fresh, t,
+                                                       BASE.params().replace(n_drop=n))))(n_drop, t)
+    np.testing.assert_array_equal(out.slots.data.count[:, 0], [PREFILL, PREFILL - 3, 0, PREFILL - 2])
+    np.testing.assert_array_equal(out.slots.data.ptr[:, 0], [PREFILL, PREFILL - 3, 0, PREFILL - 2])
     np.testing.assert_array_equal(out.z, 1)
 
 
@@ -474,7 +477,8 @@ def test_full_library_recycle_lru():
     np.testing.assert_array_equal(s1.agent["pi"], 0.0)  # copied from live context 0
     assert tree_equal(s1.cusum_model, fresh[3]) and s1.data.count == 0 and s1.steps == 0
     assert tree_equal(slot_of(out, 2), slot_of(before, 2))  # the others untouched
-    assert slot_of(out, 0).data.count == slot_of(before, 0).data.count - 5
+    # context 0, recalled at step 3, recorded 1 row since: 1 leaves it, not n_drop = 5 of its own
+    assert slot_of(out, 0).data.count == slot_of(before, 0).data.count - 1
 
 
 def test_vmapped_seeds_switch_independently():

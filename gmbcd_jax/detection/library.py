@@ -111,7 +111,9 @@ def switch_context(lib: Library, target, fresh_cusum_model: EnsembleState, t,
                    params: CusumParams, schedule_start=0) -> Library:
     """Makes `target` live (K_max = a new context); target == z changes nothing.
 
-    Any switch drops the last n_drop transitions of the old context's dataset and resets W.
+    Any switch drops the last n_drop transitions of the old context's dataset (at most those it
+    recorded since it last became live, one a step: older ones cannot be the new context's) and
+    resets W.
     A new context takes the next free slot (or, full with "recycle_lru", the least recently used
     non-live one) with copies of the live rollout model and agent, the given fresh CUSUM model, an
     empty dataset, zero sample counters and its schedule counter at `schedule_start`; a known
@@ -141,7 +143,10 @@ def switch_context(lib: Library, target, fresh_cusum_model: EnsembleState, t,
     def put(xs, x):
         return xs.at[write].set(x, mode="drop")
 
-    dropped = jax.vmap(buffer_drop_last)(s.data, jnp.where(do & (idx == old), params.n_drop, 0))
+    t = jnp.asarray(t, jnp.int32)
+    since_entry = t - lib.last_used[old]  # rows the old context recorded since it became live
+    n_drop = jnp.where(do & (idx == old), jnp.minimum(params.n_drop, since_entry), 0)
+    dropped = jax.vmap(buffer_drop_last)(s.data, n_drop)
     data = dropped.replace(ptr=put(dropped.ptr, 0), count=put(dropped.count, 0))
     slots = ContextSlot(
         rollout_model=jax.tree.map(lambda xs: put(xs, xs[old]), s.rollout_model),
@@ -150,7 +155,6 @@ def switch_context(lib: Library, target, fresh_cusum_model: EnsembleState, t,
         data=data, steps=put(s.steps, 0), since_train=put(s.since_train, 0),
         schedule_start=put(s.schedule_start, jnp.asarray(schedule_start, jnp.int32)))
 
-    t = jnp.asarray(t, jnp.int32)
     last_used = lib.last_used.at[jnp.where(do, old, k_max)].set(t, mode="drop")
     last_used = last_used.at[jnp.where(do, new_z, k_max)].set(t, mode="drop")
     return lib.replace(

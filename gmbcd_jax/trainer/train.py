@@ -241,7 +241,7 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
         slot = live_slot(lib)
         k_fit, k_fit_c, k_roll = jax.random.split(jax.random.fold_in(rs.key, 7), 3)
         n = schedule_counter(lib)
-        warm = slot.steps >= p.learning_starts
+        warm = slot.data.count >= p.learning_starts
         started = (n >= p.rollout_start) & warm
         data_all, mask_all = all_valid(slot.data)
         if cfg.shared_model:  # MBCD: one model on all of D_z plays both roles
@@ -294,7 +294,7 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
         slot = live_slot(lib)
         n = schedule_counter(lib)
         eta = schedule_value(p.eta_bounds, p.eta_values, n)
-        warm = (slot.steps >= p.learning_starts) & (rs.t >= p.random_steps)
+        warm = (slot.data.count >= p.learning_starts) & (rs.t >= p.random_steps)
         n_updates = jnp.where(due & warm, jnp.round(eta * period).astype(jnp.int32), 0)
         use_sim = (n >= p.rollout_start) & (rs.sim.count > 0) if cfg.uses_models else jnp.bool_(False)
         real_share = jnp.where(use_sim, p.real_ratio, 1.0)
