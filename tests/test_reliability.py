@@ -402,3 +402,18 @@ def test_a_full_library_and_events_past_max_events_are_each_said_once_per_run(ca
     assert (full, lost) == ({0}, {0}) and len(out) == 2
     assert "seed 7: the context library is full" in out[0] and "detected at step 700" in out[0]
     assert "seed 7: more than max_events = 4 detection events" in out[1]
+
+
+def test_the_oracle_refuses_more_true_contexts_than_slots_before_compiling(tmp_path, monkeypatch):
+    """Three true contexts (one recurs) in two slots: a ConfigError naming cusum.k_max before any
+    batch is built or file written; the scenario's first 500 steps (two contexts) pass."""
+    scn = schedules.from_contexts([{"duration": 250, "leg_factor": f, "target_velocity": v}
+                                   for f, v in ((1.0, 1.5), (0.0, 1.5), (1.0, 3.0), (1.0, 1.5))])
+    cfg = make_config("game_mbcd", "tiny", {"total_steps": 1000, "cusum": {"oracle": True, "k_max": 2}})
+    monkeypatch.setattr(runner, "BatchRun", lambda *a, **k: pytest.fail("a batch was built"))
+    with pytest.raises(ConfigError, match=r"cusum.k_max.*3 distinct true contexts"):
+        runner.run(cfg, scn, [0], str(tmp_path / "r"), progress=False)
+    assert not (tmp_path / "r" / "config.json").exists()
+    short = make_config("game_mbcd", "tiny", {"total_steps": 500, "cusum": {"oracle": True, "k_max": 2}})
+    runner.check_oracle_slots(short, scn)  # the first 500 steps: two true contexts
+    runner.check_oracle_slots(short, [scn, scn])

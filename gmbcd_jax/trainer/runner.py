@@ -51,6 +51,23 @@ def _fault_names(bits: int) -> list[str]:
     return [name for name, bit in FAULT_BITS.items() if bits & bit]
 
 
+def check_oracle_slots(cfg: Config, scenarios: Scenario | Sequence[Scenario]) -> None:
+    """With cusum.oracle every true context of a run takes a library slot: refuses a scenario
+    with more distinct true contexts in the run's steps than cusum.k_max (the oracle would find
+    the library full at every step of each further one)."""
+    if not (cfg.uses_detection and cfg.cusum.oracle):
+        return
+    for scn in [scenarios] if isinstance(scenarios, Scenario) else scenarios:
+        start, duration, truth = (np.asarray(x).reshape(-1, np.shape(x)[-1])
+                                  for x in (scn.start, scn.duration, scn.truth_id))
+        for s, d, t in zip(start, duration, truth):
+            n = len(set(t[(d > 0) & (s < cfg.total_steps)].tolist()))
+            if n > cfg.cusum.k_max:
+                raise ConfigError("cusum.k_max", cfg.cusum.k_max,
+                                  f"must be >= the scenario's {n} distinct true contexts: "
+                                  "cusum.oracle gives each its own slot")
+
+
 def check_writable(out_dir: str) -> None:
     """Fails early with a clear message if out_dir cannot take files."""
     try:
@@ -163,6 +180,7 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
     if resume and os.path.exists(saved):
         check_same_run(saved, to_dict(cfg))
     label = label or cfg.algorithm
+    check_oracle_slots(cfg, scenarios)
     batch = BatchRun(cfg, scenarios, seeds, devices)
     if tune is not None:
         batch.params = batch.place(tune(batch.params))
