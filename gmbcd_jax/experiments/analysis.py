@@ -428,7 +428,7 @@ def markdown(summary: Mapping[str, Any]) -> str:
                   f"{summary['steps']}; the figures below cover only those steps.", ""]
 
     lost = [f"{a} seed {seed} {r['events_not_stored']}" for a, runs in summary.get("per_seed", {}).items()
-            for seed, r in runs.items() if r.get("events_not_stored")]
+            for seed, r in runs.items() if r.get("events_not_stored", 0) > 0]
     if lost:
         lines += [f"**Events not stored** (logged past max_events): {', '.join(lost)}; the detection "
                   "figures below count only the stored ones (raise max_events).", ""]
