@@ -386,7 +386,8 @@ def test_chunk_sizes_cover_every_episode_once(start, total, size, want):
 
 def test_a_full_library_and_events_past_max_events_are_each_said_once_per_run(capsys):
     """Two runs of a batch: run 0 refused a new context at step 700 and logged 5 events where
-    max_events keeps 4; run 1 neither. Each warning names run 0's seed, once over two chunks."""
+    max_events keeps 4; run 1 neither. Each warning names run 0's seed, once over two chunks; a
+    refusal whose event was not stored says so."""
     from types import SimpleNamespace
     from gmbcd_jax.trainer.train import EventLog
     cfg = make_config("game_mbcd", "tiny", {"max_events": 4})
@@ -402,6 +403,9 @@ def test_a_full_library_and_events_past_max_events_are_each_said_once_per_run(ca
     assert (full, lost) == ({0}, {0}) and len(out) == 2
     assert "seed 7: the context library is full" in out[0] and "detected at step 700" in out[0]
     assert "seed 7: more than max_events = 4 detection events" in out[1]
+    late = SimpleNamespace(events=ev.replace(full=np.zeros((2, 4), bool)), lib=state.lib)
+    runner._warn_full_library(late, [7, 8], cfg, "game_mbcd", set())
+    assert "detected past max_events (its event not stored) was refused" in capsys.readouterr().out
 
 
 def test_the_oracle_refuses_more_true_contexts_than_slots_before_compiling(tmp_path, monkeypatch):

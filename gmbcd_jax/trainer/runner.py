@@ -233,8 +233,9 @@ def _warn_full_library(state: RunState, seeds, cfg, label: str, warned: set) -> 
             ev = jax.device_get(jax.tree.map(lambda x: x[r], state.events))
             at = [int(s) for s, f in zip(ev.step[:min(int(ev.n), cfg.max_events)], ev.full) if f]
             print(f"[gmbcd_jax] warning: {label} seed {seeds[r]}: the context library is full "
-                  f"(cusum.k_max = {cfg.cusum.k_max}); a new context detected at step "
-                  f"{at[0] if at else '?'} was refused and the live one kept (cusum.full_library = "
+                  f"(cusum.k_max = {cfg.cusum.k_max}); a new context detected "
+                  f"{f'at step {at[0]}' if at else 'past max_events (its event not stored)'} "
+                  f"was refused and the live one kept (cusum.full_library = "
                   f"{cfg.cusum.full_library!r}; 'recycle_lru' reuses the least recently used slot)")
             warned = warned | {int(r)}
     return warned
