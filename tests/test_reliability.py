@@ -395,16 +395,15 @@ def test_a_full_library_and_events_past_max_events_are_each_said_once_per_run(ca
                   target=np.zeros((2, 4), int), was_new=np.zeros((2, 4), bool),
                   full=np.array([[False, False, True, False], [False] * 4]), n=np.array([5, 0]))
     state = SimpleNamespace(events=ev, lib=SimpleNamespace(n_full_events=np.array([1, 0])))
-    full, lost = set(), set()
+    warned = set()
     for _ in range(2):
-        full = runner._warn_full_library(state, [7, 8], cfg, "game_mbcd", full)
-        lost = runner._warn_events_lost(state, [7, 8], cfg, "game_mbcd", lost)
+        warned = runner._warn_once(state, [7, 8], cfg, "game_mbcd", warned)
     out = capsys.readouterr().out.splitlines()
-    assert (full, lost) == ({0}, {0}) and len(out) == 2
+    assert warned == {("full", 0), ("lost", 0)} and len(out) == 2
     assert "seed 7: the context library is full" in out[0] and "detected at step 700" in out[0]
     assert "seed 7: more than max_events = 4 detection events" in out[1]
     late = SimpleNamespace(events=ev.replace(full=np.zeros((2, 4), bool)), lib=state.lib)
-    runner._warn_full_library(late, [7, 8], cfg, "game_mbcd", set())
+    runner._warn_once(late, [7, 8], cfg, "game_mbcd", {("lost", 0)})
     assert "detected past max_events (its event not stored) was refused" in capsys.readouterr().out
 
 

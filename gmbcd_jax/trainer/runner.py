@@ -201,7 +201,7 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
     total, ep_len, n_runs = cfg.n_episodes, cfg.episode_length, len(batch.seeds)
     bar = tqdm(total=cfg.total_steps, initial=start * ep_len, unit="step", disable=not progress,
                desc=f"{label} x{n_runs}", dynamic_ncols=True)
-    episode, full_warned, lost_warned = start, set(), set()
+    episode, warned = start, set()
     timing = TimingLog(os.path.join(out_dir, "timing.csv"), n_runs, ep_len, fresh=start == 0)
     try:
         for n in chunk_sizes(start, total, cfg.chunk_episodes)[:max_chunks]:
@@ -211,8 +211,7 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
             elapsed = time.perf_counter() - t0
             writer.append(metrics, state)  # padded runs are past len(seeds) and not written
             _raise_on_fault(metrics, batch.seeds, ep_len, label, ckpt)
-            full_warned = _warn_full_library(state, batch.seeds, cfg, label, full_warned)
-            lost_warned = _warn_events_lost(state, batch.seeds, cfg, label, lost_warned)
+            warned = _warn_once(state, batch.seeds, cfg, label, warned)
             episode += n
             ckpt.save(episode, state)
             timing.append(episode, elapsed)
@@ -224,12 +223,15 @@ def run(cfg: Config, scenarios: Scenario | Sequence[Scenario], seeds: Sequence[i
     return RunResult(state=state, out_dir=out_dir, episodes_done=episode, resumed_from=resumed_from)
 
 
-def _warn_full_library(state: RunState, seeds, cfg, label: str, warned: set) -> set:
+def _warn_once(state: RunState, seeds, cfg, label: str, warned: set) -> set:
     """Says once per run when its context library first refused a new context (the run goes on
-    in the live context; summary.md counts every refusal); warned holds the run indices."""
+    in the live context; summary.md counts every refusal) and when it has logged more detection
+    events than max_events keeps (the later ones are counted in episodes.csv's n_switches, not
+    stored in events.csv); warned holds the (kind, run index) pairs already said."""
     full = np.asarray(state.lib.n_full_events)[:len(seeds)]
-    for r in np.flatnonzero(full > 0):
-        if r not in warned:
+    logged = np.asarray(state.events.n)[:len(seeds)]
+    for r in range(len(seeds)):
+        if full[r] > 0 and ("full", r) not in warned:
             ev = jax.device_get(jax.tree.map(lambda x: x[r], state.events))
             at = [int(s) for s, f in zip(ev.step[:min(int(ev.n), cfg.max_events)], ev.full) if f]
             print(f"[gmbcd_jax] warning: {label} seed {seeds[r]}: the context library is full "
@@ -237,20 +239,12 @@ def _warn_full_library(state: RunState, seeds, cfg, label: str, warned: set) -> 
                   f"{f'at step {at[0]}' if at else 'past max_events (its event not stored)'} "
                   f"was refused and the live one kept (cusum.full_library = "
                   f"{cfg.cusum.full_library!r}; 'recycle_lru' reuses the least recently used slot)")
-            warned = warned | {int(r)}
-    return warned
-
-
-def _warn_events_lost(state: RunState, seeds, cfg, label: str, warned: set) -> set:
-    """Says once per run when it has logged more detection events than max_events keeps (the
-    later ones are counted in episodes.csv's n_switches, not stored in events.csv)."""
-    n = np.asarray(state.events.n)[:len(seeds)]
-    for r in np.flatnonzero(n > cfg.max_events):
-        if r not in warned:
+            warned = warned | {("full", r)}
+        if logged[r] > cfg.max_events and ("lost", r) not in warned:
             print(f"[gmbcd_jax] warning: {label} seed {seeds[r]}: more than max_events = "
                   f"{cfg.max_events} detection events; the later ones are not stored in events.csv "
                   f"(summary.md counts them as events not stored; raise max_events)")
-            warned = warned | {int(r)}
+            warned = warned | {("lost", r)}
     return warned
 
 
