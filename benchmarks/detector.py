@@ -114,6 +114,7 @@ def record(algorithm: str, preset: str, families, seeds, steps: int, out: str, o
     cusum = {**over.get("cusum", {}), "oracle": True}
     cfg = make_config(algorithm, preset, {**over, "total_steps": steps, "trace_detection": True,
                                           "cusum": cusum})
+    replayable(cfg.cusum)
     meta = {"algorithm": algorithm, "preset": preset, "steps": steps, "config": to_dict(cfg)}
     earlier = _earlier_records(out, meta, fresh)
     runs = [(f, s) for f in families for s in seeds]
@@ -146,6 +147,13 @@ def with_record(meta: dict, earlier: list[dict], mine: dict) -> dict:
     return {**meta, "runs": list(dict.fromkeys(tuple(r) for rec in records for r in rec["runs"])),
             "device": ", ".join(dict.fromkeys(r["device"] for r in records)),
             "wall_s": round(sum(r["wall_s"] for r in records), 1), "records": records}
+
+
+def replayable(cusum: CusumConfig) -> None:
+    """A ConfigError unless the replay can compute this detector from the recorded evidence."""
+    if cusum.new_mode == "mean":
+        raise ConfigError("cusum.new_mode", "mean", "is not replayable: the trace keeps per-block "
+                          "evidence, not the per-output residuals its running mean needs; use std or var")
 
 
 def variant_params(base: CusumConfig, variant: dict):
@@ -353,6 +361,7 @@ def replay(out: str, grid: dict | None = None, log=print, name: str = "detector.
         meta = json.load(f)
     base = CusumConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in meta["config"]["cusum"].items()
                           if k not in ("oracle",)})
+    replayable(base)
     grid = grid or GRID
     default = {k: getattr(base, k) for k in grid}
     variants = [dict(zip(grid, vals)) for vals in itertools.product(*grid.values())]

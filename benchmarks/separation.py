@@ -5,7 +5,11 @@ episode), the difference d between the two contexts' outcomes Y = (s' - s, r) pe
 the spread (std) of Y over those transitions; and the largest predictive std, as one share f of
 that spread in every output, at which the context's own Gaussian model gathers h nats on the
 reference context's model within `within` steps: the mean over transitions of the KL between the
-two, sum_d d_d^2 / (2 (f spread_d)^2) per step, times `within`, equals h.
+two, sum_d d_d^2 / (2 (f spread_d)^2) per step, times `within`, equals h. With --preset, also that
+preset's CUSUM ensemble fit on the reference's first 80%, and on the last 20% what two kinds of
+"new" hypothesis make of its residuals, no change (the reference: largest W) and the change (the
+context, from the same (s, a): steps to h): the detector's (a larger variance, eqs. 16-17) and a
+mean shift by the running mean of the standardized residuals (not in the detector).
 
     python -m benchmarks.separation --context wind=-4
     python -m benchmarks.separation --context target_velocity=3 --steps 5000
@@ -59,10 +63,9 @@ def transitions(context: dict, reference: dict, steps: int, episode_length: int,
     return {"y": y, "y_context": y_ctx, "x_velocity": v, "obs": obs, "action": act}
 
 
-def model_std(preset: str, t: dict, seed: int = 0) -> np.ndarray:
+def held_out_gaussian(preset: str, t: dict, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The preset's CUSUM ensemble fit on the first 80% of the reference transitions (as a context's
-    fit: holdout split, early stop): per output, the median over the last 20% of its combined
-    Gaussian's predictive std."""
+    fit: holdout split, early stop): its combined Gaussian's mean and std [T_held, D] on the last 20%."""
     cfg = make_config("game_mbcd", preset)
     n = int(0.8 * len(t["y"]))
     obs, y = jnp.asarray(t["obs"]), jnp.asarray(t["y"])
@@ -72,19 +75,66 @@ def model_std(preset: str, t: dict, seed: int = 0) -> np.ndarray:
     state, _ = jax.jit(make_fit(cfg.model, cfg.fit))(k_fit, ensemble_init(k_init, cfg.model), data,
                                                        jnp.ones(n, bool))
     mean, var = ensemble_apply(cfg.model, state, obs[n:], jnp.asarray(t["action"][n:]))
-    return np.median(np.sqrt(np.asarray(combine(mean, var)[1])), axis=0)
+    mu, v = combine(mean, var)
+    return np.asarray(mu, np.float64), np.sqrt(np.asarray(v, np.float64))
+
+
+def mean_shift_cusum(u: np.ndarray, tau: float, cost: float) -> np.ndarray:
+    """W_t [T] of a CUSUM whose "new" hypothesis shifts the live Gaussian's mean by m std per output,
+    m the running mean (time constant tau, from 0) of the standardized residuals u [T, D] before
+    step t: W_t = max(0, W_{t-1} + sum_d (u_d m_d - m_d^2 / 2) - cost), never reset."""
+    W, w, m = np.empty(len(u)), 0.0, np.zeros(u.shape[-1])
+    for i, x in enumerate(u):
+        w = max(0.0, w + float(x @ m - m @ m / 2) - cost)
+        W[i], m = w, m + (x - m) / tau
+    return W
+
+
+def variance_cusum(u: np.ndarray, delta: float) -> np.ndarray:
+    """W_t [T] under the public code's joint "new" hypothesis (eqs. 16-17, std mode, no floor): the
+    live Gaussian centred delta std from the observation, log-ratio (sum_d u_d^2 - D delta^2) / 2."""
+    W, w = np.empty(len(u)), 0.0
+    for i, x in enumerate(u):
+        w = max(0.0, w + float(x @ x - len(x) * delta ** 2) / 2)
+        W[i] = w
+    return W
+
+
+def first_crossing(W: np.ndarray, h: float) -> int | None:
+    """Steps until W first exceeds h (1 = the first step), or None."""
+    hit = np.flatnonzero(W > h)
+    return int(hit[0]) + 1 if hit.size else None
+
+
+def _detectors(mu, std, t, h, taus, costs, delta) -> list[dict]:
+    """Per "new" hypothesis: the largest W over the held-out reference transitions (no change: any
+    crossing of h is a false alarm) and the steps to h on the context's from the same (s, a)."""
+    n = len(t["y"]) - len(mu)
+    u_ref, u_ctx = ((t[k][n:] - mu) / std for k in ("y", "y_context"))
+    rows = [("variance", {"delta": delta}, lambda u: variance_cusum(u, delta))]
+    rows += [("mean_shift", {"tau": tau, "cost": c}, lambda u, tau=tau, c=c: mean_shift_cusum(u, tau, c))
+             for tau in taus for c in costs]
+    return [{"new": kind, **knobs, "reference_max_W": float(run(u_ref).max()),
+             "reference_steps": len(u_ref), "context_steps_to_h": first_crossing(run(u_ctx), h)}
+            for kind, knobs, run in rows]
 
 
 def separation(context: dict, reference: dict | None = None, steps: int = 3000, episode_length: int = 1000,
-               seed: int = 0, h: float = 100.0, within: int = 200, preset: str | None = None) -> dict:
+               seed: int = 0, h: float = 100.0, within: int = 200, preset: str | None = None,
+               taus=(25.0, 50.0, 100.0), costs=(0.0, 0.25, 0.5), delta: float = 2.0) -> dict:
     """Per output of Y: mean |d|, mean d and the spread of Y; f_needed (the module's docstring);
-    with a preset, its fitted model's predictive std per output (model_std) and what the change
-    gives a detector at that std (_with_model)."""
+    with a preset, its fitted model's predictive std per output (the median over the held-out
+    transitions), what the change gives a detector at that std were its mean exact (_with_model),
+    and what two kinds of "new" hypothesis make of the model's own residuals (_detectors)."""
     check_number("--steps", steps, lo=1, integer=True)
     check_number("--within", within, lo=1, integer=True)
     check_number("--h", h, lo=0, lo_open=True)
     if preset is not None:
         check_choice("--preset", preset, PRESETS)
+    for tau in taus:
+        check_number("--tau", tau, lo=1)
+    for c in costs:
+        check_number("--cost", c, lo=0)
     t = transitions(context, reference or {}, steps, episode_length, seed)
     d = (t["y_context"] - t["y"]).astype(np.float64)
     spread = t["y"].astype(np.float64).std(0)
@@ -92,7 +142,7 @@ def separation(context: dict, reference: dict | None = None, steps: int = 3000, 
     return {"context": context, "reference": reference or {}, "steps": steps,
             "mean_abs_d": np.abs(d).mean(0).tolist(), "mean_d": d.mean(0).tolist(), "spread": spread.tolist(),
             "f_needed": float(np.sqrt(kl_at_spread * within / h)), "h": h, "within": within,
-            **({} if preset is None else _with_model(d, model_std(preset, t, seed), h))}
+            **({} if preset is None else _with_model(d, t, preset, seed, h, taus, costs, delta))}
 
 
 def nats_per_step(d: np.ndarray, std: np.ndarray) -> float:
@@ -101,12 +151,14 @@ def nats_per_step(d: np.ndarray, std: np.ndarray) -> float:
     return float(np.mean(np.sum(d ** 2 / (2 * np.asarray(std, np.float64) ** 2), axis=-1)))
 
 
-def _with_model(d: np.ndarray, std: np.ndarray, h: float) -> dict:
-    """The fitted model's std and, were its mean exact, the nats a step the change gives and the
-    steps to gather h."""
-    kl = nats_per_step(d, std)
-    return {"model_std": std.tolist(), "model_nats_per_step": kl,
-            "model_steps_to_h": int(np.ceil(h / kl)) if kl else None}
+def _with_model(d, t, preset, seed, h, taus, costs, delta) -> dict:
+    """The fitted model's std (median over the held-out transitions) and, were its mean exact, the
+    nats a step the change gives and the steps to gather h; and its "new" hypotheses (_detectors)."""
+    mu, std = held_out_gaussian(preset, t, seed)
+    kl = nats_per_step(d, np.median(std, axis=0))
+    return {"model_std": np.median(std, axis=0).tolist(), "model_nats_per_step": kl,
+            "model_steps_to_h": int(np.ceil(h / kl)) if kl else None,
+            "detectors": _detectors(mu, std, t, h, taus, costs, delta)}
 
 
 def parse_context(text: str, where: str = "--context") -> dict:
@@ -122,6 +174,14 @@ def parse_context(text: str, where: str = "--context") -> dict:
     return out
 
 
+def parse_numbers(text: str, where: str) -> tuple[float, ...]:
+    """"25,50" -> (25.0, 50.0); an error names the option."""
+    try:
+        return tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise ConfigError(where, text, "want comma-separated numbers") from None
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--context", required=True, metavar="NAME=V,...", help="the changed context's values")
@@ -131,10 +191,14 @@ def main(argv=None) -> None:
     ap.add_argument("--h", type=float, default=100.0)
     ap.add_argument("--within", type=int, default=200)
     ap.add_argument("--preset", default=None, help="also fit this preset's ensemble on the reference "
-                    "transitions and table its predictive std")
+                    "transitions and table its predictive std and its detectors")
+    ap.add_argument("--tau", default="25,50,100", help="the mean-shift \"new\" hypothesis's time constants")
+    ap.add_argument("--cost", default="0,0.25,0.5", help="... and its costs in nats a step")
+    ap.add_argument("--delta", type=float, default=2.0, help="the variance \"new\" hypothesis's shift")
     a = ap.parse_args(argv)
     ctx, ref = parse_context(a.context), parse_context(a.reference, "--reference")
-    r = separation(ctx, ref, a.steps, seed=a.seed, h=a.h, within=a.within, preset=a.preset)
+    r = separation(ctx, ref, a.steps, seed=a.seed, h=a.h, within=a.within, preset=a.preset,
+                   taus=parse_numbers(a.tau, "--tau"), costs=parse_numbers(a.cost, "--cost"), delta=a.delta)
     names = [f"d_obs{i}" for i in range(len(r["spread"]) - 1)] + ["r"]
     std = r.get("model_std") or [float("nan")] * len(names)
     print("| output | mean abs d | mean d | spread | mean abs d / spread | model std / spread |\n"
@@ -147,6 +211,13 @@ def main(argv=None) -> None:
         steps = r["model_steps_to_h"]
         print(f"the {a.preset} model's std (its mean exact): {r['model_nats_per_step']:.4g} nats a step, "
               f"h in {'never' if steps is None else f'{steps} steps'}")
+        print(f"\nits \"new\" hypotheses on its own residuals ({r['detectors'][0]['reference_steps']} held-out "
+              "transitions of each context, from the same (s, a); no density floor, no gate):\n"
+              "| new | knobs | reference: largest W | context: steps to h |\n|---|---|---|---|")
+        for row in r["detectors"]:
+            knobs = ", ".join(f"{k} {row[k]:g}" for k in ("delta", "tau", "cost") if k in row)
+            hit = row["context_steps_to_h"]
+            print(f"| {row['new']} | {knobs} | {row['reference_max_W']:.1f} | {'never' if hit is None else hit} |")
 
 
 if __name__ == "__main__":

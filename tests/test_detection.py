@@ -144,7 +144,7 @@ def test_config_validation():
                          ("disagreement_gate", 0.0), ("density_floor", -1e-8), ("n_drop", -1),
                          ("full_library", "lru"), ("k_max", 1), ("new_shift", "reward"),
                          ("calibration", "on"), ("new_cost", -1.0), ("recall_cost", -2.0), ("llr_clip", -0.5),
-                         ("shared_block", -0.1), ("oracle", 1)]:
+                         ("shared_block", -0.1), ("new_tau", 0.5), ("oracle", 1)]:
         with pytest.raises(ConfigError) as err:
             CusumConfig(**{field: value}).validate("cusum.")
         assert err.value.field == f"cusum.{field}"
@@ -161,12 +161,16 @@ def _np_floored(log_p, floor=1e-8):
     return np.log(np.exp(log_p) + floor)
 
 
-def _np_new(y, mu, var, delta=2.0, new_mode="std", new_shift="joint"):
-    """log p_new: per hypothesis, the Gaussian centred delta * scale from Y on the outputs it shifts
-    (joint: all; per_block: s' - s, r, both) and the live one on the others; mixed uniformly."""
-    scale = np.sqrt(var) if new_mode == "std" else var
+def _np_new(y, mu, var, delta=2.0, new_mode="std", new_shift="joint", m=None):
+    """log p_new: per hypothesis, the Gaussian centred delta * scale from Y (new_mode "mean": the live
+    one's mean moved by m std) on the outputs it shifts (joint: all; per_block: s' - s, r, both) and
+    the live one on the others; mixed uniformly."""
     per_dim = lambda d: -0.5 * (d ** 2 / var + np.log(var) + np.log(2 * np.pi))
-    shifted, live = per_dim(delta * scale), per_dim(y - mu)
+    if new_mode == "mean":
+        shifted = per_dim(y - mu - m * np.sqrt(var))
+    else:
+        shifted = per_dim(delta * (np.sqrt(var) if new_mode == "std" else var))
+    live = per_dim(y - mu)
     reward, every = np.arange(len(y)) == len(y) - 1, np.ones(len(y), bool)
     masks = [every] if new_shift == "joint" else [~reward, reward, every]
     return np.logaddexp.reduce([np.where(m, shifted, live).sum() for m in masks]) - np.log(len(masks))
@@ -175,7 +179,8 @@ def _np_new(y, mu, var, delta=2.0, new_mode="std", new_shift="joint"):
 @pytest.mark.parametrize("new_mode,new_shift,calibration,shared", [
     ("std", "joint", "off", False), ("var", "joint", "off", False), ("std", "per_block", "off", False),
     ("var", "per_block", "off", False), ("std", "per_block", "inflate", False),
-    ("var", "joint", "full", False), ("std", "per_block", "inflate", True)])
+    ("var", "joint", "full", False), ("std", "per_block", "inflate", True), ("mean", "joint", "off", False),
+    ("mean", "per_block", "full", False)])
 def test_context_log_likelihoods_match_numpy(new_mode, new_shift, calibration, shared):
     """The public MBCD code's statistic: combined Gaussian with 1e-6 added to its variance, the
     "new" Gaussian centred delta * scale from Y (on every output, or per block mixed with the live
@@ -183,7 +188,8 @@ def test_context_log_likelihoods_match_numpy(new_mode, new_shift, calibration, s
     standard deviations. With calibration, each context's variance is first scaled by its
     ensemble's holdout calibration (only where above 1 for "inflate"). With shared_block, a known
     context's block whose mean (mu_k - mu_z)^2 / (var_k + var_z) is below it takes the live
-    context's log-density (the threshold: the median gap, so that both cases arise)."""
+    context's log-density (the threshold: the median gap, so that both cases arise). new_mode "mean"
+    moves the live Gaussian's mean by m of its stds; the residuals returned are (y - mu_z) / std_z."""
     k_max, z, delta = 3, 1, 2.0
     rng = np.random.default_rng(3)
     calib = rng.uniform(0.3, 4.0, (k_max, D))
@@ -192,6 +198,7 @@ def test_context_log_likelihoods_match_numpy(new_mode, new_shift, calibration, s
     tr = stream_from(constant_ensemble(0, 0.3), 4, 6)
     scale = {"off": np.ones_like(calib), "inflate": np.maximum(calib, 1.0), "full": calib}[calibration]
     ref_known, ref_new, ref_dis, gaps = np.zeros((6, k_max)), np.zeros(6), np.zeros(6), []
+    m, ref_u = rng.normal(0.0, 1.0, D), np.zeros((6, D))
     for i in range(6):
         obs, act, rew, nxt = (np.asarray(v[i], np.float64) for v in
                               (tr.obs, tr.action, tr.reward, tr.next_obs))
@@ -204,7 +211,8 @@ def test_context_log_likelihoods_match_numpy(new_mode, new_shift, calibration, s
         gap = np.array([[np.mean((mus[k][b] - mus[z][b]) ** 2 / (vars_[k][b] + vars_[z][b])) for b in blocks]
                         for k in range(k_max)])
         gaps.append((gap, ll))  # the known ones follow once the threshold is known
-        ref_new[i] = _np_floored(_np_new(y, mus[z], vars_[z], delta, new_mode, new_shift))
+        ref_new[i] = _np_floored(_np_new(y, mus[z], vars_[z], delta, new_mode, new_shift, m))
+        ref_u[i] = (y - mus[z]) / np.sqrt(vars_[z])
         ref_dis[i] = np.linalg.norm(gauss[z][2].std(0))
     others = np.array([g[np.arange(k_max) != z] for g, _ in gaps])
     threshold = float(np.median(others)) if shared else 0.0
@@ -214,12 +222,14 @@ def test_context_log_likelihoods_match_numpy(new_mode, new_shift, calibration, s
         assert 0 < (others < threshold).sum() < others.size
     params = CusumConfig(delta=delta, new_mode=new_mode, new_shift=new_shift, calibration=calibration,
                          shared_block=threshold).params()
-    lk, ln, dis = jax.jit(jax.vmap(
-        lambda o, a, r, n: context_log_likelihoods(TINY, stacked, o, a, r, n, z, params)))(
+    lk, ln, dis, u = jax.jit(jax.vmap(
+        lambda o, a, r, n: context_log_likelihoods(TINY, stacked, o, a, r, n, z, params,
+                                                   jnp.asarray(m, jnp.float32))))(
         tr.obs, tr.action, tr.reward, tr.next_obs)
     np.testing.assert_allclose(lk, ref_known, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(ln, ref_new, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(dis, ref_dis, rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(u, ref_u, rtol=1e-4, atol=1e-4)
 
 
 # ---------------------------------------------------------------- cusum_update on controlled streams
@@ -313,6 +323,48 @@ def test_detection_delay_matches_lai():
         assert np.all(np.asarray(first) > 0) and np.all(np.asarray(n_known) > 0)
         ratio = np.asarray(first, np.float64).mean() / (h / kl)
         assert abs(ratio - 1.0) < 0.04, (kl, ratio)
+
+
+def _shifted_stream(model, b, n, seed=0):
+    """n transitions whose Y is the constant model's mean moved by b of its stds (variance + 1e-6) in
+    the first output and exact in the others: every standardized residual is (b, 0, ..., 0)."""
+    rng = np.random.default_rng(seed)
+    mu, var, _ = np_combined(model, np.zeros(TINY.obs_dim), np.zeros(TINY.act_dim))
+    y = np.tile(mu + b * np.sqrt(var + 1e-6) * (np.arange(D) == 0), (n, 1))
+    obs = rng.standard_normal((n, TINY.obs_dim))
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    return Transition(obs=f32(obs), action=f32(rng.uniform(-1, 1, (n, TINY.act_dim))),
+                      reward=f32(y[:, -1]), next_obs=f32(obs + y[:, :-1]))
+
+
+def test_the_mean_shift_new_hypothesis_detects_a_small_persistent_shift_at_the_closed_form_step():
+    """Residuals of b = 1 std in one output, from a library whose live context has 5 samples (gate
+    opens at the 7th step, min_steps 10): after j open steps the running mean is b q_j,
+    q_j = 1 - (1 - 1/tau)^j, so each step adds b^2 q_j - b^2 q_j^2 / 2 (numpy float64) and "new" is
+    opened where that sum first exceeds h; the running mean is reset by the switch and does not
+    move while the gate is closed. The larger-variance "new" (std, delta 2) loses (b^2 - D delta^2) / 2
+    a step there and never switches."""
+    b, tau, n = 1.0, 10.0, 120
+    params = BASE.params().replace(density_floor=jnp.float32(0.0), new_tau=jnp.float32(tau))
+    m = models()
+    stream = _shifted_stream(m["A"], b, n)
+    q = 1 - (1 - 1 / tau) ** np.arange(n, dtype=np.float64)
+    open_from = 6  # steps 5 + i > min_steps 10
+    W = np.cumsum(b * b * q - b * b * q * q / 2)
+    expected = open_from + int(np.argmax(W > float(BASE.h)))
+    assert expected < n - 5
+    lib = make_library(steps=5)
+    lib_mean, ev = run_stream(lib, stream, m["fresh"], 100, params.replace(new_mode="mean"))
+    sw = np.flatnonzero(np.asarray(ev.switched))
+    assert sw.tolist() == [expected] and ev.was_new[expected]
+    np.testing.assert_array_equal(lib_mean.resid_mean, 0.0)  # reset; the new context's gate closed since
+    before, _ = run_stream(lib, jax.tree.map(lambda x: x[:expected], stream), m["fresh"], 100,
+                           params.replace(new_mode="mean"))
+    j = expected - open_from  # open steps before the switching one
+    np.testing.assert_allclose(before.resid_mean, b * q[j] * (np.arange(D) == 0), atol=1e-5)
+    np.testing.assert_allclose(before.W[-1], W[j - 1], rtol=1e-4)
+    _, ev_std = run_stream(lib, stream, m["fresh"], 100, params)
+    assert not np.asarray(ev_std.switched).any() and float(np.max(ev_std.max_W)) == 0.0
 
 
 # ---------------------------------------------------------------- library with real small ensembles

@@ -237,6 +237,15 @@ def test_vary_and_ranks_parse_and_name_the_field_of_bad_input():
     assert e.value.field == "cusum.disagreement_gate"
 
 
+def test_a_mean_shift_new_hypothesis_is_refused_before_recording(tmp_path):
+    """new_mode "mean" needs per-output residuals the trace does not keep: record names the field
+    before training anything or writing a file."""
+    with pytest.raises(ConfigError) as e:
+        detector.record("game_mbcd", "tiny", ["stationary"], [0], 200, str(tmp_path),
+                        overrides={"cusum": {"new_mode": "mean"}})
+    assert e.value.field == "cusum.new_mode" and not list(tmp_path.iterdir())
+
+
 def test_a_recording_without_changes_replays_to_false_alarms_alone(tmp_path):
     """A stationary recording (no true change): the replay scores every alarm as false, here the 20
     steps on which the live model loses 1000 nats (each crosses h alone), and tables it."""

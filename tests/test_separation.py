@@ -49,5 +49,32 @@ def test_a_presets_fitted_model_gives_its_std_and_the_changes_nats_a_step():
     kl = np.mean(np.sum(d ** 2 / (2 * std ** 2), axis=-1))
     np.testing.assert_allclose(r["model_nats_per_step"], kl, rtol=1e-5)
     assert r["model_steps_to_h"] == int(np.ceil(100.0 / kl))
+    rows = r["detectors"]  # the variance "new" and 3 x 3 mean-shift ones, on the 40 held-out steps
+    assert [x["new"] for x in rows] == ["variance"] + ["mean_shift"] * 9
+    assert all(x["reference_steps"] == 40 and x["reference_max_W"] >= 0 for x in rows)
     with pytest.raises(ConfigError, match="--preset"):
         separation.separation({"wind": -4.0}, steps=10, preset="huge")
+    with pytest.raises(ConfigError, match="--tau"):
+        separation.separation({"wind": -4.0}, steps=10, preset="tiny", taus=(0.5,))
+    with pytest.raises(ConfigError, match="--cost"):
+        separation.parse_numbers("0,x", "--cost")
+
+
+def test_the_mean_shift_cusum_gathers_a_constant_shift_by_the_closed_form():
+    """Residuals b in one output from step 1: the running mean after k steps is b (1 - (1 - 1/tau)^k),
+    so each step adds b^2 q - b^2 q^2 / 2 - cost (q of the steps before); at tau 1 that is b^2 / 2 - cost
+    from step 2, h = 100 crossed at step 52 for b = 2. The variance one adds (sum u^2 - D delta^2) / 2."""
+    b, tau, cost, T = 2.0, 10.0, 0.25, 300
+    u = np.zeros((T, 3))
+    u[:, 1] = b
+    q = 1 - (1 - 1 / tau) ** np.arange(T, dtype=np.float64)
+    llr = b * b * q - b * b * q * q / 2 - cost
+    W, w = [], 0.0
+    for x in llr:
+        w = max(0.0, w + x)
+        W.append(w)
+    np.testing.assert_allclose(separation.mean_shift_cusum(u, tau, cost), W, rtol=1e-12)
+    assert separation.first_crossing(separation.mean_shift_cusum(u, 1.0, 0.0), 100.0) == 52
+    assert separation.first_crossing(separation.mean_shift_cusum(-u, 1.0, 2.5), 100.0) is None
+    np.testing.assert_allclose(separation.variance_cusum(u, 1.0), np.arange(1, T + 1) * (b * b - 3) / 2)
+    assert separation.first_crossing(separation.variance_cusum(u, 2.0), 1.0) is None

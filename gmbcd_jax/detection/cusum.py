@@ -10,7 +10,7 @@ reward), which is also what the detector benchmark records and replays (benchmar
 
 Split between static and traced settings: `CusumConfig` (frozen, validated) holds everything;
 `CusumConfig.params()` turns it into `CusumParams`, whose values (h, delta, gates, floor, n_drop,
-new_shift, calibration, new_cost, recall_cost, llr_clip, shared_block) are traced leaves, so
+new_shift, calibration, new_cost, recall_cost, llr_clip, shared_block, new_tau) are traced leaves, so
 sweeping them (or vmapping over them) reuses one compilation, while new_mode, full_library,
 oracle and the library shape (k_max, dataset_capacity) are static.
 """
@@ -26,7 +26,7 @@ from gmbcd_jax.models.ensemble import (LOG_2PI, VAR_EPS, EnsembleConfig, Ensembl
                                        ensemble_apply, gaussian_log_prob, model_targets)
 from gmbcd_jax.validation import ConfigError, check_choice, check_number
 
-NEW_MODES = ("std", "var")
+NEW_MODES = ("std", "var", "mean")
 NEW_SHIFTS = ("joint", "per_block")
 CALIBRATIONS = ("off", "inflate", "full")
 FULL_LIBRARY_MODES = ("stay", "recycle_lru")
@@ -47,6 +47,7 @@ class CusumParams:
     recall_cost: jax.Array        # nats charged to every known hypothesis every step
     llr_clip: jax.Array           # each step's best log-ratio at most llr_clip, order kept; 0 = none
     shared_block: jax.Array       # blocks a known slot predicts like the live one: scored by the live one
+    new_tau: jax.Array            # time constant of the residuals' running mean (new_mode "mean")
     new_mode: str = struct.field(pytree_node=False, default="std")
     full_library: str = struct.field(pytree_node=False, default="stay")
 
@@ -57,7 +58,11 @@ class CusumConfig:
 
     new_mode: the "new" hypothesis is the live model's Gaussian centred delta * scale away from the
       observation (eqs. 16-17), scale = the standard deviation for "std" (public code) or
-      diag(Sigma) for "var" (thesis eq. 16 as written).
+      diag(Sigma) for "var" (thesis eq. 16 as written); or, for "mean" (not in [A] or the thesis),
+      the live model's Gaussian moved by m standard deviations per output, m the running mean
+      (time constant new_tau) of the live model's standardized residuals over the steps W moved
+      since the last reset, taken before each step: a larger variance gains on the live model
+      only where residuals are large, a mean shift wherever they keep one sign (delta unused).
     new_shift: which outputs that shift moves. "joint" (public code): all of Y = (s' - s, r) at
       once, so its log-ratio to the live model is (sum_d z_d^2 - D delta^2) / 2 and a change of the
       reward alone (1 of D = 18 outputs) only counts beyond about 7.4 predicted stds. "per_block":
@@ -94,6 +99,7 @@ class CusumConfig:
       used non-live context with the new one (also counted in n_full_events).
     oracle: switch at the scenario's true change points to the true context's slot (a new slot on
       a first visit) instead of by CUSUM: perfect detection, for benchmarks and ablations.
+    new_tau: the time constant, in steps, of new_mode "mean"'s running mean.
     k_max, dataset_capacity: library shape (static), for library_init and slot_init.
     """
     h: float = 100.0
@@ -105,6 +111,7 @@ class CusumConfig:
     recall_cost: float = 0.0
     llr_clip: float = 0.0
     shared_block: float = 0.0
+    new_tau: float = 50.0
     min_steps: int = 5000
     disagreement_gate: float = 0.5
     density_floor: float = 1e-8
@@ -124,6 +131,7 @@ class CusumConfig:
         check_number(f"{where}recall_cost", self.recall_cost, lo=0)
         check_number(f"{where}llr_clip", self.llr_clip, lo=0)
         check_number(f"{where}shared_block", self.shared_block, lo=0)
+        check_number(f"{where}new_tau", self.new_tau, lo=1)
         check_number(f"{where}min_steps", self.min_steps, lo=0, integer=True)
         check_number(f"{where}disagreement_gate", self.disagreement_gate, lo=0, lo_open=True)
         check_number(f"{where}density_floor", self.density_floor, lo=0)
@@ -146,6 +154,7 @@ class CusumConfig:
                            recall_cost=jnp.float32(self.recall_cost),
                            llr_clip=jnp.float32(self.llr_clip),
                            shared_block=jnp.float32(self.shared_block),
+                           new_tau=jnp.float32(self.new_tau),
                            new_mode=self.new_mode, full_library=self.full_library)
 
 
@@ -205,6 +214,17 @@ def new_hypothesis_blocks(ev: Evidence, delta, new_mode: str) -> jax.Array:
     return -0.5 * (shift2 + ev.logvar + ev.block_dims * LOG_2PI)
 
 
+def mean_shift_blocks(live, resid, resid_mean) -> jax.Array:
+    """new_mode "mean" per block: log N(y; mu + m std, var) = the live block's log density plus the
+    block sum of u m - m^2 / 2 (u = (y - mu) / std, m = resid_mean)."""
+    return live + block_sums(resid * resid_mean - resid_mean ** 2 / 2)
+
+
+def running_mean(resid_mean, resid, tau, gate_open) -> jax.Array:
+    """m + (u - m) / tau while the gate is open (W moves), else m."""
+    return jnp.where(gate_open, resid_mean + (resid - resid_mean) / tau, resid_mean)
+
+
 def new_log_likelihood(live, new, per_block) -> jax.Array:
     """Unfloored log p_new from per-block log densities [..., 2] under the live model and under the
     shifted Gaussian: "per_block" (traced bool) the uniform mixture of the dynamics block shifted,
@@ -224,30 +244,35 @@ def ensemble_disagreement(member_means) -> jax.Array:
     return jnp.linalg.norm(jnp.std(member_means, axis=0), axis=-1)
 
 
-def hypothesis_log_likelihoods(ev: Evidence, gap, z, params: CusumParams):
+def hypothesis_log_likelihoods(ev: Evidence, gap, z, params: CusumParams, resid=None, resid_mean=None):
     """(loglik_known [K_max], loglik_new), floored, from every slot's evidence [K_max, 2], its block
     gaps to the live slot z [K_max, 2] (block_gaps) and z, which the "new" hypothesis shifts; a
-    block slot k shares with z (gap below shared_block) counts z's likelihood."""
+    block slot k shares with z (gap below shared_block) counts z's likelihood. new_mode "mean"
+    also takes the live slot's standardized residuals [D] and their running mean [D]."""
     live = jax.tree.map(lambda x: x[z], ev)
-    new = new_log_likelihood(live.loglik, new_hypothesis_blocks(live, params.delta, params.new_mode),
-                             params.per_block)
+    shifted = (mean_shift_blocks(live.loglik, resid, resid_mean) if params.new_mode == "mean"
+               else new_hypothesis_blocks(live, params.delta, params.new_mode))
+    new = new_log_likelihood(live.loglik, shifted, params.per_block)
     known = jnp.where(gap < params.shared_block, live.loglik, ev.loglik).sum(-1)
     return floored(known, params.density_floor), floored(new, params.density_floor)
 
 
 def context_log_likelihoods(ens_cfg: EnsembleConfig, cusum_models: EnsembleState, obs, act, reward,
-                            next_obs, z, params: CusumParams):
+                            next_obs, z, params: CusumParams, resid_mean):
     """Log-likelihoods of Y given X under every library slot's CUSUM ensemble.
 
-    cusum_models has a leading K_max axis. Returns (loglik_known [K_max], loglik_new, disagreement):
-    the combined-Gaussian log-likelihood per slot (variance calibrated per params.calibration;
-    blocks it shares with the live slot scored by the live slot), the "new" hypothesis built from
-    live slot z (both floored), and the live ensemble's disagreement at X.
+    cusum_models has a leading K_max axis; resid_mean [D] is new_mode "mean"'s running mean.
+    Returns (loglik_known [K_max], loglik_new, disagreement, resid): the combined-Gaussian
+    log-likelihood per slot (variance calibrated per params.calibration; blocks it shares with the
+    live slot scored by the live slot), the "new" hypothesis built from live slot z (both
+    floored), the live ensemble's disagreement at X and its standardized residuals (y - mu) / std [D].
     """
     y, mu, var, disagreement = context_gaussians(ens_cfg, cusum_models, obs, act, reward, next_obs)
     var = calibrated_var(var, cusum_models.calibration, params.calibration)
-    known, new = hypothesis_log_likelihoods(evidence(y, mu, var), block_gaps(mu, var, z), z, params)
-    return known, new, disagreement[z]
+    resid = jnp.nan_to_num((y - mu[z]) / jnp.sqrt(var[z]))
+    known, new = hypothesis_log_likelihoods(evidence(y, mu, var), block_gaps(mu, var, z), z, params,
+                                            resid, resid_mean)
+    return known, new, disagreement[z], resid
 
 
 def cusum_gate(steps, disagreement, params: CusumParams) -> jax.Array:

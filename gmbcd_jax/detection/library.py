@@ -15,7 +15,7 @@ from flax import struct
 
 from gmbcd_jax.buffers import RingBuffer, Transition, buffer_drop_last, buffer_init
 from gmbcd_jax.detection.cusum import (CusumParams, context_log_likelihoods, cusum_decide,
-                                       cusum_gate, cusum_statistics)
+                                       cusum_gate, cusum_statistics, running_mean)
 from gmbcd_jax.models.ensemble import EnsembleConfig, EnsembleState
 
 
@@ -38,6 +38,7 @@ class Library:
     n_contexts: jax.Array     # K, slots in use
     last_used: jax.Array      # [K_max] global step when each context was last entered or left
     W: jax.Array              # [K_max + 1] CUSUM statistics, last = "new"
+    resid_mean: jax.Array     # [D] running mean of the live model's standardized residuals (reset with W)
     n_switches: jax.Array
     n_new: jax.Array
     n_recalls: jax.Array
@@ -75,6 +76,7 @@ def library_init(slot0: ContextSlot, k_max: int) -> Library:
     zero = jnp.int32(0)
     return Library(slots=slots, active=jnp.arange(k_max) == 0, z=zero, n_contexts=jnp.int32(1),
                    last_used=jnp.zeros(k_max, jnp.int32), W=jnp.zeros(k_max + 1, jnp.float32),
+                   resid_mean=jnp.zeros(slot0.data.data.obs.shape[-1] + 1, jnp.float32),
                    n_switches=zero, n_new=zero, n_recalls=zero, n_full_events=zero)
 
 
@@ -113,7 +115,7 @@ def switch_context(lib: Library, target, fresh_cusum_model: EnsembleState, t,
 
     Any switch drops the last n_drop transitions of the old context's dataset (at most those it
     recorded since it last became live, one a step: older ones cannot be the new context's) and
-    resets W.
+    resets W and the residuals' running mean.
     A new context takes the next free slot (or, full with "recycle_lru", the least recently used
     non-live one) with copies of the live rollout model and agent, the given fresh CUSUM model, an
     empty dataset, zero sample counters and its schedule counter at `schedule_start`; a known
@@ -161,6 +163,7 @@ def switch_context(lib: Library, target, fresh_cusum_model: EnsembleState, t,
         slots=slots, active=put(lib.active, True), z=new_z,
         n_contexts=lib.n_contexts + (is_new & ~full), last_used=last_used,
         W=jnp.where(do | full_event, jnp.zeros_like(lib.W), lib.W),
+        resid_mean=jnp.where(do | full_event, jnp.zeros_like(lib.resid_mean), lib.resid_mean),
         n_switches=lib.n_switches + do, n_new=lib.n_new + is_new,
         n_recalls=lib.n_recalls + (do & ~want_new), n_full_events=lib.n_full_events + full_event)
 
@@ -176,12 +179,15 @@ def detect_step(ens_cfg: EnsembleConfig, lib: Library, transition: Transition,
     call record_transition after this, so that it lands in the context now live.
     """
     tr, z = transition, lib.z
-    loglik_known, loglik_new, disagreement = context_log_likelihoods(
-        ens_cfg, lib.slots.cusum_model, tr.obs, tr.action, tr.reward, tr.next_obs, z, params)
+    loglik_known, loglik_new, disagreement, resid = context_log_likelihoods(
+        ens_cfg, lib.slots.cusum_model, tr.obs, tr.action, tr.reward, tr.next_obs, z, params,
+        lib.resid_mean)
     gate_open = cusum_gate(lib.slots.steps[z], disagreement, params)
     W = cusum_statistics(lib.W, loglik_known, loglik_new, lib.active, z, gate_open, params)
     W_reset, detected, target = cusum_decide(W, z, params.h)
-    new = switch_context(lib.replace(W=W_reset), target, fresh_cusum_model, t, params, schedule_start)
+    resid_mean = running_mean(lib.resid_mean, resid, params.new_tau, gate_open)
+    new = switch_context(lib.replace(W=W_reset, resid_mean=resid_mean), target, fresh_cusum_model, t,
+                         params, schedule_start)
     return new, DetectionEvent(detected=detected, switched=new.n_switches > lib.n_switches,
                                target=target, was_new=new.n_new > lib.n_new,
                                full=new.n_full_events > lib.n_full_events, max_W=jnp.max(W),
