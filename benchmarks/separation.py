@@ -14,6 +14,7 @@ mean shift by the running mean of the standardized residuals (not in the detecto
     python -m benchmarks.separation --context wind=-4
     python -m benchmarks.separation --context target_velocity=3 --steps 5000
     python -m benchmarks.separation --context wind=-4 --steps 20000 --preset quick  # and its model's std
+    python -m benchmarks.separation --context wind=-4 --steps 20000 --preset thesis --held-smooth 0.9  # detectors off-policy
 """
 from __future__ import annotations
 
@@ -39,9 +40,12 @@ def env_params(values: dict, where: str = "--context") -> EnvParams:
     return schedules.params_at(schedules.from_contexts([{**values, "duration": 1}], where), 0)[0]
 
 
-def transitions(context: dict, reference: dict, steps: int, episode_length: int, seed: int) -> dict:
-    """Per transition of a uniform random policy in the reference context: Y under the reference
-    (y [T, D]), under the context from the same (s, a) (y_context), and the reference's x velocity."""
+def transitions(context: dict, reference: dict, steps: int, episode_length: int, seed: int,
+                smooth: float = 0.0) -> dict:
+    """Per transition of a random policy in the reference context: Y under the reference (y [T, D]),
+    under the context from the same (s, a) (y_context), and the reference's x velocity. The policy's
+    actions are a_t = smooth a_{t-1} + sqrt(1 - smooth^2) e_t, clipped to [-1, 1], e_t uniform on
+    [-1, 1] (smooth 0: uniform)."""
     env = NonStationaryHalfCheetah(EnvConfig(physics="mujoco_c", episode_length=episode_length))
     ref, ctx = env_params(reference, "--reference"), env_params(context)
 
@@ -54,7 +58,9 @@ def transitions(context: dict, reference: dict, steps: int, episode_length: int,
     @jax.jit
     def episode(key):
         k_reset, k_act = jax.random.split(key)
-        actions = jax.random.uniform(k_act, (episode_length, env.act_dim), minval=-1.0, maxval=1.0)
+        noise = jax.random.uniform(k_act, (episode_length, env.act_dim), minval=-1.0, maxval=1.0)
+        ar = lambda a, e: (lambda b: (b, b))(jnp.clip(smooth * a + np.sqrt(1 - smooth ** 2) * e, -1.0, 1.0))
+        actions = jax.lax.scan(ar, jnp.zeros(env.act_dim), noise)[1]
         return jax.lax.scan(step, env.reset(k_reset), actions)[1]
 
     keys = jax.random.split(jax.random.key(seed), -(-steps // episode_length))
@@ -63,9 +69,10 @@ def transitions(context: dict, reference: dict, steps: int, episode_length: int,
     return {"y": y, "y_context": y_ctx, "x_velocity": v, "obs": obs, "action": act}
 
 
-def held_out_gaussian(preset: str, t: dict, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """The preset's CUSUM ensemble fit on the first 80% of the reference transitions (as a context's
-    fit: holdout split, early stop): its combined Gaussian's mean and std [T_held, D] on the last 20%."""
+def held_out_gaussian(preset: str, t: dict, held: dict, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The preset's CUSUM ensemble fit on the first 80% of the reference transitions t (as a
+    context's fit: holdout split, early stop): its combined Gaussian's mean and std [T_held, D] on
+    the held-out transitions `held`."""
     cfg = make_config("game_mbcd", preset)
     n = int(0.8 * len(t["y"]))
     obs, y = jnp.asarray(t["obs"]), jnp.asarray(t["y"])
@@ -74,7 +81,7 @@ def held_out_gaussian(preset: str, t: dict, seed: int = 0) -> tuple[np.ndarray, 
     k_init, k_fit = jax.random.split(jax.random.key(seed))
     state, _ = jax.jit(make_fit(cfg.model, cfg.fit))(k_fit, ensemble_init(k_init, cfg.model), data,
                                                        jnp.ones(n, bool))
-    mean, var = ensemble_apply(cfg.model, state, obs[n:], jnp.asarray(t["action"][n:]))
+    mean, var = ensemble_apply(cfg.model, state, jnp.asarray(held["obs"]), jnp.asarray(held["action"]))
     mu, v = combine(mean, var)
     return np.asarray(mu, np.float64), np.sqrt(np.asarray(v, np.float64))
 
@@ -106,11 +113,10 @@ def first_crossing(W: np.ndarray, h: float) -> int | None:
     return int(hit[0]) + 1 if hit.size else None
 
 
-def _detectors(mu, std, t, h, taus, costs, delta) -> list[dict]:
+def _detectors(mu, std, held, h, taus, costs, delta) -> list[dict]:
     """Per "new" hypothesis: the largest W over the held-out reference transitions (no change: any
     crossing of h is a false alarm) and the steps to h on the context's from the same (s, a)."""
-    n = len(t["y"]) - len(mu)
-    u_ref, u_ctx = ((t[k][n:] - mu) / std for k in ("y", "y_context"))
+    u_ref, u_ctx = ((held[k] - mu) / std for k in ("y", "y_context"))
     rows = [("variance", {"delta": delta}, lambda u: variance_cusum(u, delta))]
     rows += [("mean_shift", {"tau": tau, "cost": c}, lambda u, tau=tau, c=c: mean_shift_cusum(u, tau, c))
              for tau in taus for c in costs]
@@ -121,11 +127,14 @@ def _detectors(mu, std, t, h, taus, costs, delta) -> list[dict]:
 
 def separation(context: dict, reference: dict | None = None, steps: int = 3000, episode_length: int = 1000,
                seed: int = 0, h: float = 100.0, within: int = 200, preset: str | None = None,
-               taus=(25.0, 50.0, 100.0), costs=(0.0, 0.25, 0.5), delta: float = 2.0) -> dict:
+               taus=(25.0, 50.0, 100.0), costs=(0.0, 0.25, 0.5), delta: float = 2.0,
+               held_smooth: float | None = None) -> dict:
     """Per output of Y: mean |d|, mean d and the spread of Y; f_needed (the module's docstring);
     with a preset, its fitted model's predictive std per output (the median over the held-out
     transitions), what the change gives a detector at that std were its mean exact (_with_model),
-    and what two kinds of "new" hypothesis make of the model's own residuals (_detectors)."""
+    and what two kinds of "new" hypothesis make of the model's own residuals (_detectors). The
+    held-out transitions are the last 20% of the uniform policy's, or, with held_smooth, as many
+    fresh ones of a policy of that action smoothing (transitions): a policy the model has not seen."""
     check_number("--steps", steps, lo=1, integer=True)
     check_number("--within", within, lo=1, integer=True)
     check_number("--h", h, lo=0, lo_open=True)
@@ -135,6 +144,8 @@ def separation(context: dict, reference: dict | None = None, steps: int = 3000, 
         check_number("--tau", tau, lo=1)
     for c in costs:
         check_number("--cost", c, lo=0)
+    if held_smooth is not None:
+        check_number("--held-smooth", held_smooth, lo=0, hi=1, hi_open=True)
     t = transitions(context, reference or {}, steps, episode_length, seed)
     d = (t["y_context"] - t["y"]).astype(np.float64)
     spread = t["y"].astype(np.float64).std(0)
@@ -142,7 +153,17 @@ def separation(context: dict, reference: dict | None = None, steps: int = 3000, 
     return {"context": context, "reference": reference or {}, "steps": steps,
             "mean_abs_d": np.abs(d).mean(0).tolist(), "mean_d": d.mean(0).tolist(), "spread": spread.tolist(),
             "f_needed": float(np.sqrt(kl_at_spread * within / h)), "h": h, "within": within,
-            **({} if preset is None else _with_model(d, t, preset, seed, h, taus, costs, delta))}
+            **({} if preset is None else
+               _with_model(d, t, _held_out(t, held_smooth, context, reference or {}, episode_length, seed),
+                           preset, seed, h, taus, costs, delta))}
+
+
+def _held_out(t: dict, smooth, context, reference, episode_length, seed) -> dict:
+    """The last 20% of t, or as many fresh transitions of the smooth policy (another seed)."""
+    n = int(0.8 * len(t["y"]))
+    if smooth is None:
+        return {k: v[n:] for k, v in t.items()}
+    return transitions(context, reference, len(t["y"]) - n, episode_length, seed + 1, smooth)
 
 
 def nats_per_step(d: np.ndarray, std: np.ndarray) -> float:
@@ -151,14 +172,14 @@ def nats_per_step(d: np.ndarray, std: np.ndarray) -> float:
     return float(np.mean(np.sum(d ** 2 / (2 * np.asarray(std, np.float64) ** 2), axis=-1)))
 
 
-def _with_model(d, t, preset, seed, h, taus, costs, delta) -> dict:
+def _with_model(d, t, held, preset, seed, h, taus, costs, delta) -> dict:
     """The fitted model's std (median over the held-out transitions) and, were its mean exact, the
     nats a step the change gives and the steps to gather h; and its "new" hypotheses (_detectors)."""
-    mu, std = held_out_gaussian(preset, t, seed)
+    mu, std = held_out_gaussian(preset, t, held, seed)
     kl = nats_per_step(d, np.median(std, axis=0))
     return {"model_std": np.median(std, axis=0).tolist(), "model_nats_per_step": kl,
             "model_steps_to_h": int(np.ceil(h / kl)) if kl else None,
-            "detectors": _detectors(mu, std, t, h, taus, costs, delta)}
+            "detectors": _detectors(mu, std, held, h, taus, costs, delta)}
 
 
 def parse_context(text: str, where: str = "--context") -> dict:
@@ -195,10 +216,13 @@ def main(argv=None) -> None:
     ap.add_argument("--tau", default="25,50,100", help="the mean-shift \"new\" hypothesis's time constants")
     ap.add_argument("--cost", default="0,0.25,0.5", help="... and its costs in nats a step")
     ap.add_argument("--delta", type=float, default=2.0, help="the variance \"new\" hypothesis's shift")
+    ap.add_argument("--held-smooth", type=float, default=None, metavar="RHO",
+                    help="hold out fresh transitions of a policy with this action smoothing (0 <= RHO < 1)")
     a = ap.parse_args(argv)
     ctx, ref = parse_context(a.context), parse_context(a.reference, "--reference")
     r = separation(ctx, ref, a.steps, seed=a.seed, h=a.h, within=a.within, preset=a.preset,
-                   taus=parse_numbers(a.tau, "--tau"), costs=parse_numbers(a.cost, "--cost"), delta=a.delta)
+                   taus=parse_numbers(a.tau, "--tau"), costs=parse_numbers(a.cost, "--cost"), delta=a.delta,
+                   held_smooth=a.held_smooth)
     names = [f"d_obs{i}" for i in range(len(r["spread"]) - 1)] + ["r"]
     std = r.get("model_std") or [float("nan")] * len(names)
     print("| output | mean abs d | mean d | spread | mean abs d / spread | model std / spread |\n"
@@ -211,8 +235,9 @@ def main(argv=None) -> None:
         steps = r["model_steps_to_h"]
         print(f"the {a.preset} model's std (its mean exact): {r['model_nats_per_step']:.4g} nats a step, "
               f"h in {'never' if steps is None else f'{steps} steps'}")
+        policy = "uniform" if a.held_smooth is None else f"smoothed {a.held_smooth:g}"
         print(f"\nits \"new\" hypotheses on its own residuals ({r['detectors'][0]['reference_steps']} held-out "
-              "transitions of each context, from the same (s, a); no density floor, no gate):\n"
+              f"transitions of each context, from the same (s, a), {policy} policy; no density floor, no gate):\n"
               "| new | knobs | reference: largest W | context: steps to h |\n|---|---|---|---|")
         for row in r["detectors"]:
             knobs = ", ".join(f"{k} {row[k]:g}" for k in ("delta", "tau", "cost") if k in row)

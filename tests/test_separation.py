@@ -78,3 +78,22 @@ def test_the_mean_shift_cusum_gathers_a_constant_shift_by_the_closed_form():
     assert separation.first_crossing(separation.mean_shift_cusum(-u, 1.0, 2.5), 100.0) is None
     np.testing.assert_allclose(separation.variance_cusum(u, 1.0), np.arange(1, T + 1) * (b * b - 3) / 2)
     assert separation.first_crossing(separation.variance_cusum(u, 2.0), 1.0) is None
+
+
+def test_a_smoothed_policy_keeps_its_actions_close_and_is_held_out_fresh():
+    """smooth 0 is the uniform policy (the same actions); smooth 0.9 gives a lag-1 autocorrelation
+    near 0.9 in every actuator (clipping lowers it a little), the uniform one near 0. With
+    held_smooth the detectors run on as many fresh transitions as the 20% they replace; a value
+    out of [0, 1) names --held-smooth."""
+    uniform = separation.transitions({"wind": -4.0}, {}, 200, 200, 3)
+    np.testing.assert_array_equal(separation.transitions({"wind": -4.0}, {}, 200, 200, 3, 0.0)["action"],
+                                  uniform["action"])
+    smooth = separation.transitions({"wind": -4.0}, {}, 200, 200, 3, 0.9)["action"].astype(np.float64)
+    lag1 = lambda a: np.array([np.corrcoef(a[:-1, j], a[1:, j])[0, 1] for j in range(a.shape[1])])
+    assert np.all(lag1(smooth) > 0.75) and np.all(np.abs(lag1(uniform["action"].astype(np.float64))) < 0.25)
+    assert np.abs(smooth).max() <= 1.0
+    r = separation.separation({"wind": -4.0}, steps=200, episode_length=100, preset="tiny", taus=(50.0,),
+                              costs=(0.5,), held_smooth=0.9)
+    assert [x["reference_steps"] for x in r["detectors"]] == [40, 40]
+    with pytest.raises(ConfigError, match="--held-smooth"):
+        separation.separation({"wind": -4.0}, steps=10, preset="tiny", held_smooth=1.0)
