@@ -357,7 +357,8 @@ def test_the_mean_shift_new_hypothesis_detects_a_small_persistent_shift_at_the_c
     lib_mean, ev = run_stream(lib, stream, m["fresh"], 100, params.replace(new_mode="mean"))
     sw = np.flatnonzero(np.asarray(ev.switched))
     assert sw.tolist() == [expected] and ev.was_new[expected]
-    np.testing.assert_array_equal(lib_mean.resid_mean, 0.0)  # reset; the new context's gate closed since
+    assert not np.asarray(ev.gate_open)[expected + 1:].any()  # the new context's gate stays closed
+    np.testing.assert_array_equal(lib_mean.resid_mean, 0.0)  # so the reset mean stays 0
     before, _ = run_stream(lib, jax.tree.map(lambda x: x[:expected], stream), m["fresh"], 100,
                            params.replace(new_mode="mean"))
     j = expected - open_from  # open steps before the switching one

@@ -62,7 +62,10 @@ class CusumConfig:
       the live model's Gaussian moved by m standard deviations per output, m the running mean
       (time constant new_tau) of the live model's standardized residuals over the steps W moved
       since the last reset, taken before each step: a larger variance gains on the live model
-      only where residuals are large, a mean shift wherever they keep one sign (delta unused).
+      only where residuals are large, a mean shift wherever they keep one sign (delta unused;
+      joint log-ratio sum_d (u_d m_d - m_d^2 / 2)). A refit of the live model keeps m, as it keeps
+      W; one outlying residual u moves m by u / new_tau, after which "new" lies at the floor until
+      m decays (about new_tau ln(|u| / new_tau) steps).
     new_shift: which outputs that shift moves. "joint" (public code): all of Y = (s' - s, r) at
       once, so its log-ratio to the live model is (sum_d z_d^2 - D delta^2) / 2 and a change of the
       reward alone (1 of D = 18 outputs) only counts beyond about 7.4 predicted stds. "per_block":
