@@ -6,10 +6,11 @@ the spread (std) of Y over those transitions; and the largest predictive std, as
 that spread in every output, at which the context's own Gaussian model gathers h nats on the
 reference context's model within `within` steps: the mean over transitions of the KL between the
 two, sum_d d_d^2 / (2 (f spread_d)^2) per step, times `within`, equals h. With --preset, also that
-preset's CUSUM ensemble fit on the reference's first 80%, and on the last 20% what two kinds of
-"new" hypothesis make of its residuals, no change (the reference: largest W) and the change (the
+preset's CUSUM ensemble fit on the reference's first 80%, and on the last 20% (or, with
+--held-smooth, as many fresh transitions of a smoothed policy) what two kinds of "new" hypothesis
+make of its residuals, no change (the reference: largest W) and the change (the
 context, from the same (s, a): steps to h): the detector's (a larger variance, eqs. 16-17) and a
-mean shift by the running mean of the standardized residuals (not in the detector).
+mean shift by the running mean of the standardized residuals (`cusum.new_mode: mean`).
 
     python -m benchmarks.separation --context wind=-4
     python -m benchmarks.separation --context target_velocity=3 --steps 5000
