@@ -75,7 +75,7 @@ def held_out_gaussian(preset: str, t: dict, held: dict, seed: int = 0) -> tuple[
     context's fit: holdout split, early stop): its combined Gaussian's mean and std [T_held, D] on
     the held-out transitions `held`."""
     cfg = make_config("game_mbcd", preset)
-    n = int(0.8 * len(t["y"]))
+    n = _n_fit(t)
     obs, y = jnp.asarray(t["obs"]), jnp.asarray(t["y"])
     data = Transition(obs=obs[:n], action=jnp.asarray(t["action"][:n]), reward=y[:n, -1],
                       next_obs=obs[:n] + y[:n, :-1])
@@ -87,25 +87,30 @@ def held_out_gaussian(preset: str, t: dict, held: dict, seed: int = 0) -> tuple[
     return np.asarray(mu, np.float64), np.sqrt(np.asarray(v, np.float64))
 
 
+def cusum_path(llr: np.ndarray) -> np.ndarray:
+    """W_t = max(0, W_{t-1} + llr_t) from W_0 = 0, never reset: [T]."""
+    W, w = np.empty(len(llr)), 0.0
+    for i, x in enumerate(llr):
+        w = max(0.0, w + float(x))
+        W[i] = w
+    return W
+
+
 def mean_shift_cusum(u: np.ndarray, tau: float, cost: float) -> np.ndarray:
     """W_t [T] of a CUSUM whose "new" hypothesis shifts the live Gaussian's mean by m std per output,
     m the running mean (time constant tau, from 0) of the standardized residuals u [T, D] before
-    step t: W_t = max(0, W_{t-1} + sum_d (u_d m_d - m_d^2 / 2) - cost), never reset."""
-    W, w, m = np.empty(len(u)), 0.0, np.zeros(u.shape[-1])
+    step t: log-ratio sum_d (u_d m_d - m_d^2 / 2) - cost."""
+    before = np.empty_like(u, dtype=np.float64)
+    m = np.zeros(u.shape[-1])
     for i, x in enumerate(u):
-        w = max(0.0, w + float(x @ m - m @ m / 2) - cost)
-        W[i], m = w, m + (x - m) / tau
-    return W
+        before[i], m = m, m + (x - m) / tau
+    return cusum_path((u * before).sum(-1) - (before * before).sum(-1) / 2 - cost)
 
 
 def variance_cusum(u: np.ndarray, delta: float) -> np.ndarray:
     """W_t [T] under the public code's joint "new" hypothesis (eqs. 16-17, std mode, no floor): the
     live Gaussian centred delta std from the observation, log-ratio (sum_d u_d^2 - D delta^2) / 2."""
-    W, w = np.empty(len(u)), 0.0
-    for i, x in enumerate(u):
-        w = max(0.0, w + float(x @ x - len(x) * delta ** 2) / 2)
-        W[i] = w
-    return W
+    return cusum_path(((u * u).sum(-1) - u.shape[-1] * delta ** 2) / 2)
 
 
 def first_crossing(W: np.ndarray, h: float) -> int | None:
@@ -159,9 +164,14 @@ def separation(context: dict, reference: dict | None = None, steps: int = 3000, 
                            preset, seed, h, taus, costs, delta))}
 
 
+def _n_fit(t: dict) -> int:
+    """The transitions of t the model is fit on: the first 80%."""
+    return int(0.8 * len(t["y"]))
+
+
 def _held_out(t: dict, smooth, context, reference, episode_length, seed) -> dict:
     """The last 20% of t, or as many fresh transitions of the smooth policy (another seed)."""
-    n = int(0.8 * len(t["y"]))
+    n = _n_fit(t)
     if smooth is None:
         return {k: v[n:] for k, v in t.items()}
     return transitions(context, reference, len(t["y"]) - n, episode_length, seed + 1, smooth)

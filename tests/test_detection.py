@@ -161,19 +161,19 @@ def _np_floored(log_p, floor=1e-8):
     return np.log(np.exp(log_p) + floor)
 
 
-def _np_new(y, mu, var, delta=2.0, new_mode="std", new_shift="joint", m=None):
+def _np_new(y, mu, var, delta=2.0, new_mode="std", new_shift="joint", resid_mean=None):
     """log p_new: per hypothesis, the Gaussian centred delta * scale from Y (new_mode "mean": the live
-    one's mean moved by m std) on the outputs it shifts (joint: all; per_block: s' - s, r, both) and
+    one's mean moved by resid_mean std) on the outputs it shifts (joint: all; per_block: s' - s, r, both) and
     the live one on the others; mixed uniformly."""
     per_dim = lambda d: -0.5 * (d ** 2 / var + np.log(var) + np.log(2 * np.pi))
     if new_mode == "mean":
-        shifted = per_dim(y - mu - m * np.sqrt(var))
+        shifted = per_dim(y - mu - resid_mean * np.sqrt(var))
     else:
         shifted = per_dim(delta * (np.sqrt(var) if new_mode == "std" else var))
     live = per_dim(y - mu)
     reward, every = np.arange(len(y)) == len(y) - 1, np.ones(len(y), bool)
     masks = [every] if new_shift == "joint" else [~reward, reward, every]
-    return np.logaddexp.reduce([np.where(m, shifted, live).sum() for m in masks]) - np.log(len(masks))
+    return np.logaddexp.reduce([np.where(mask, shifted, live).sum() for mask in masks]) - np.log(len(masks))
 
 
 @pytest.mark.parametrize("new_mode,new_shift,calibration,shared", [
