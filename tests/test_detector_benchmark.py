@@ -20,7 +20,8 @@ LOOSE = {"h": 100.0, "min_steps": 300, "disagreement_gate": 1e6, "density_floor"
 def test_replay_equals_the_closed_loop_detector_until_its_first_switch():
     """Fed the evidence a closed-loop run recorded, the replay of that run's own settings alarms at
     the step and with the target of the run's first switch, for every seed and for per_block and
-    joint, calibrated or not (per-run traced settings: one batch, one compilation)."""
+    joint, calibrated or not (per-run traced settings: one batch, one compilation); the trace's W
+    at that step is the state the switch crossed h from, and W and m are reset the step after."""
     cfg = make_config("game_mbcd", "tiny", {"total_steps": 1500, "trace_detection": True, "cusum": LOOSE})
     scn = schedules.from_contexts([{"duration": 700}, {"duration": 800, "target_velocity": 3.0, "leg_factor": 0.0}])
     variants = [{"new_shift": "per_block", "calibration": "off"}, {"new_shift": "joint", "calibration": "inflate"}]
@@ -33,6 +34,7 @@ def test_replay_equals_the_closed_loop_detector_until_its_first_switch():
         state, m = batch.chunk(cfg.chunk_episodes)(state, batch.params)
         parts.append(jax.tree.map(lambda x: np.asarray(x).reshape((len(runs), -1) + x.shape[3:]), m.trace))
     trace = {k: jnp.asarray(np.concatenate([p[k] for p in parts], 1)) for k in detector.TRACE_FIELDS}
+    W, m = (np.concatenate([p[k] for p in parts], 1) for k in ("W", "resid_mean"))
     alarm, target, live = (np.asarray(x) for x in detector.replay_runs(trace, own, cfg.model.obs_dim))
     ev = jax.device_get(state.events)
     firsts = []
@@ -45,6 +47,9 @@ def test_replay_equals_the_closed_loop_detector_until_its_first_switch():
         first = int(np.flatnonzero(alarm[r, r])[0])
         assert (first, int(target[r, r, first])) == (step, tgt)
         assert np.all(live[r, r, :first + 1] == 0)
+        # the trace's W is the state each step starts from: one clipped step below h, then reset
+        assert LOOSE["h"] - LOOSE["llr_clip"] < W[r, step].max() <= LOOSE["h"]
+        assert not W[r, step + 1].any() and not m[r, step + 1].any()
         firsts.append(step)
     assert len(firsts) >= 3 and len(set(firsts)) > 1  # switches happened, not one trajectory's
 
@@ -273,3 +278,24 @@ def test_a_recording_without_changes_replays_to_false_alarms_alone(tmp_path):
     shown = [r["variant"] for r in detector.ranked(res)]
     assert "| stationary | 1200.00, 1200 |" in detector.table(res, shown)
     assert detector.per_change_table(res, shown).count("\n") == 1  # its head alone
+
+
+def test_the_closed_trace_tables_the_gate_share_and_the_mean_shifts_gain_per_step():
+    """Two 4-step windows of a synthetic trace: the gate opens on samples > min_steps and
+    disagreement < gate; the gain is ||m||^2 / 2 - new_cost - D / (2 (2 new_tau - 1)), m at the
+    window's last step (new_tau 50, D = 18: noise 0.0909...)."""
+    from benchmarks import closed_trace
+    cfg = make_config("game_mbcd", "tiny", {"cusum": {"new_mode": "mean", "new_cost": 0.5, "new_tau": 50.0,
+                                                     "min_steps": 100, "disagreement_gate": 1.0}})
+    T, D, K = 8, 18, cfg.k_max
+    m = np.zeros((1, T, D))
+    m[0, 3, :2] = [1.2, 0.9]  # ||m|| = 1.5 at the first window's end
+    W = np.zeros((1, T, K + 1))
+    W[0, 5, -1] = 42.0
+    d = {"W": W, "resid_mean": m, "z": np.zeros((1, T), int), "truth": np.zeros((1, T), int),
+         "samples": np.array([[50, 150, 150, 150, 150, 150, 150, 150]]),
+         "disagreement": np.array([[0.1, 0.1, 2.0, 0.5, 0.5, 0.5, 0.5, 3.0]])}
+    rows = closed_trace.windows(cfg, d, 4).splitlines()[2:]
+    gain = 1.5 ** 2 / 2 - 0.5 - D / (2 * (2 * 50 - 1))
+    assert rows[0] == f"| 0 | 0-4 | 0 | 0 | 0.0 | 0.50 | 1.50 | {gain:+.2f} |"
+    assert rows[1] == f"| 0 | 4-8 | 0 | 0 | 42.0 | 0.75 | 0.00 | {-0.5 - D / 198:+.2f} |"

@@ -49,7 +49,7 @@ def run_study(study: Study | Suite, *, seeds: int | str | None = None,
     else:
         studies, dirs = (study,), [out or os.path.join("results", study.name)]
         batch_root = None
-    contexts = [_contexts(s) for s in studies]
+    contexts = [study_contexts(s) for s in studies]
     pad_to = max(len(c) for c in contexts)  # scenarios of one shape stack into a batch
     plans = [_plan(s, c, d, seeds, _algorithms(s, algorithms, in_suite=batch_root is not None), steps,
                    preset, pad_to) for s, c, d in zip(studies, contexts, dirs)]
@@ -165,7 +165,8 @@ class _Plan:
     loglik_batch: int
 
 
-def _contexts(study: Study) -> list[dict]:
+def study_contexts(study: Study) -> list[dict]:
+    """The study's contexts: its own, or its built-in scenario's."""
     return list(study.contexts or schedules.builtin_contexts(study.scenario, study.scenario_steps))
 
 

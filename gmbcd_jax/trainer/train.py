@@ -170,7 +170,8 @@ def detection_trace(ens_cfg, lib: Library, tr: Transition, truth) -> dict:
     """What the detector sees at one transition, before it decides (benchmarks/detector.py replays
     it): every slot's Evidence under each of CALIBRATIONS ([K_max, modes, 2 blocks] per field),
     every slot's block gaps to each slot as the live one ([K_max live, modes, K_max, 2]), each
-    slot's ensemble disagreement, real samples and activity, the live slot and the true id."""
+    slot's ensemble disagreement, real samples and activity, the live slot and the true id, and the
+    detector's state it starts from (W, resid_mean)."""
     y, mu, var, disagreement = context_gaussians(ens_cfg, lib.slots.cusum_model, tr.obs, tr.action,
                                                  tr.reward, tr.next_obs)
     calib = lib.slots.cusum_model.calibration
@@ -180,7 +181,7 @@ def detection_trace(ens_cfg, lib: Library, tr: Transition, truth) -> dict:
     every_live = jnp.arange(mu.shape[0])
     gap = jnp.stack([jax.vmap(lambda j: block_gaps(mu, v, j))(every_live) for v in cal], axis=1)
     return dict(stacked, gap=gap, disagreement=disagreement, steps=lib.slots.steps, active=lib.active,
-                z=lib.z, truth=jnp.asarray(truth, jnp.int32))
+                z=lib.z, truth=jnp.asarray(truth, jnp.int32), W=lib.W, resid_mean=lib.resid_mean)
 
 
 def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:

@@ -1,0 +1,93 @@
+"""The detector's own state in a closed-loop run (issue 32): what W, the mean shift's m and the gate did.
+
+Runs a study's contexts for one algorithm at a preset, the seeds as one vmapped batch, with
+`Config.trace_detection` (the detector decides: no oracle), and saves per seed and step the state
+each step starts from, W [K_max + 1] (last: "new") and resid_mean m [D], with the live slot z, the
+true context id and the gate's inputs (the live CUSUM ensemble's disagreement and samples). It
+tables windows of --window steps: live and true context, the largest W of "new", the share of steps
+the gate was open, ||m|| at the window's end and what "new" under cusum.new_mode mean gains per
+step once m has settled on a steady shift mu of the standardized residuals,
+||m||^2 / 2 - new_cost - D / (2 (2 new_tau - 1)) (the last term: the running mean's own noise):
+above 0 for W to grow at all, above h / 200 for a change to be found within 200 steps.
+
+    python -m benchmarks.closed_trace benchmarks/holds/wind_thesis_models_mean.yaml --seeds 0,1 --from 14000 --out runs/trace_mean.npz
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import jax
+import numpy as np
+
+from gmbcd_jax.config import make_config, merge
+from gmbcd_jax.envs import schedules
+from gmbcd_jax.experiments.study import study_contexts
+from gmbcd_jax.trainer.runner import BatchRun, chunk_sizes
+from gmbcd_jax.validation import load_study
+
+FIELDS = ("W", "resid_mean", "z", "truth")
+
+
+def trace(study_path: str, preset: str, seeds, overrides=None, algorithm: str | None = None):
+    """(cfg, per-seed arrays [seeds, steps, ...] of FIELDS plus the live slot's disagreement and
+    samples, and per-episode returns [seeds, episodes])."""
+    study = load_study(study_path)
+    over = merge(dict(study.overrides.get(preset, {}) or {}), overrides or {})
+    cfg = make_config(algorithm or study.algorithms[0], preset,
+                      {**over, "total_steps": study.steps, "trace_detection": True})
+    batch = BatchRun(cfg, schedules.from_contexts(study_contexts(study)), list(seeds))
+    state, parts, t0 = batch.init(), [], time.perf_counter()
+    for n in chunk_sizes(0, cfg.n_episodes, cfg.chunk_episodes):
+        state, m = batch.chunk(n)(state, batch.params)
+        tr = {k: np.asarray(v) for k, v in jax.device_get(m.trace).items()}
+        flat = {k: v.reshape((len(seeds), -1) + v.shape[3:]) for k, v in tr.items()}
+        z = flat["z"][..., None]
+        parts.append({**{k: flat[k] for k in FIELDS},
+                      "disagreement": np.take_along_axis(flat["disagreement"], z, -1)[..., 0],
+                      "samples": np.take_along_axis(flat["steps"], z, -1)[..., 0],
+                      "ret": np.asarray(jax.device_get(m.ret))})
+        print(f"[closed_trace] {sum(p['z'].shape[1] for p in parts)} steps, "
+              f"{time.perf_counter() - t0:.0f} s", flush=True)
+    return cfg, {k: np.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
+
+
+def windows(cfg, d: dict, window: int, start: int = 0) -> str:
+    """The markdown table of every seed's windows from step `start` on."""
+    c = cfg.cusum
+    noise = d["resid_mean"].shape[-1] / (2 * (2 * c.new_tau - 1))
+    gate = (d["samples"] > c.min_steps) & (d["disagreement"] < c.disagreement_gate)
+    rows = ["| seed | steps | live z | true id | max W new | gate open | ||m|| at end | ||m||^2/2 - cost - noise |",
+            "|---|---|---|---|---|---|---|---|"]
+    for s in range(d["z"].shape[0]):
+        for t in range(start, d["z"].shape[1], window):
+            w = slice(t, t + window)
+            m = np.linalg.norm(d["resid_mean"][s, min(t + window, d["z"].shape[1]) - 1])
+            rows.append(f"| {s} | {t}-{t + window} | {d['z'][s, t]} | {d['truth'][s, t]} | "
+                        f"{d['W'][s, w, -1].max():.1f} | {gate[s, w].mean():.2f} | {m:.2f} | "
+                        f"{m * m / 2 - c.new_cost - noise:+.2f} |")
+    return "\n".join(rows)
+
+
+def main(argv=None) -> None:
+    from benchmarks.run import set_overrides
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("study", help="a study name or YAML path")
+    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--algorithm", default=None, help="default: the study's first")
+    ap.add_argument("--seeds", default="0,1")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE")
+    ap.add_argument("--window", type=int, default=250)
+    ap.add_argument("--from", dest="start", type=int, default=0, help="first step tabled")
+    ap.add_argument("--out", default=os.path.join("runs", "closed_trace.npz"))
+    a = ap.parse_args(argv)
+    seeds = [int(s) for s in a.seeds.split(",")]
+    cfg, d = trace(a.study, a.preset, seeds, set_overrides(a.set), a.algorithm)
+    os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
+    np.savez_compressed(a.out, seeds=np.asarray(seeds), **d)
+    print(windows(cfg, d, a.window, a.start))
+
+
+if __name__ == "__main__":
+    main()
