@@ -1,4 +1,6 @@
 """Config validation: every bad input is refused before compilation, naming field, value, allowed."""
+import pathlib
+
 import pytest
 
 from gmbcd_jax.config import make_config
@@ -105,3 +107,22 @@ def test_presets_resolve_for_every_algorithm():
         assert (tuple(q.eta_bounds), tuple(q.eta_values), q.real_ratio) == ((40000,), (1.0, 0.2), 1.0)
         assert tuple(q.f_values) == tuple(4 * f for f in t.f_values)
     assert make_config("mbcd", "quick").schedule.sac_every == 5  # 1 and 0.2 a step: 5 and 1 a period
+
+
+SHIPPED = sorted(p for d in ("experiments", "benchmarks/holds") for p in
+                 (pathlib.Path(__file__).resolve().parents[1] / d).glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_every_shipped_study_builds_at_every_preset_it_gives_settings_for(path):
+    """Each study file the project ships (experiments/, benchmarks/holds/) builds every algorithm's
+    config at the presets its overrides name (the quick one where it names none), as `experiment`
+    does before it compiles: steps, episode length and settings valid there."""
+    from gmbcd_jax.experiments.study import _plan, study_contexts
+    from gmbcd_jax.validation import load
+    found = load(str(path))
+    for study in getattr(found, "studies", (found,)):
+        contexts = study_contexts(study)
+        for preset in study.overrides or ("quick",):
+            plan = _plan(study, contexts, "unused", None, study.algorithms, None, preset, len(contexts))
+            assert set(plan.cfgs) == set(study.algorithms)
