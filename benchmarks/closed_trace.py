@@ -22,6 +22,7 @@ import jax
 import numpy as np
 
 from gmbcd_jax.config import make_config, merge
+from gmbcd_jax.detection.cusum import cusum_gate
 from gmbcd_jax.envs import schedules
 from gmbcd_jax.experiments.study import study_contexts
 from gmbcd_jax.trainer.runner import BatchRun, chunk_sizes
@@ -57,7 +58,7 @@ def windows(cfg, d: dict, window: int, start: int = 0) -> str:
     """The markdown table of every seed's windows from step `start` on."""
     c = cfg.cusum
     noise = d["resid_mean"].shape[-1] / (2 * (2 * c.new_tau - 1))
-    gate = (d["samples"] > c.min_steps) & (d["disagreement"] < c.disagreement_gate)
+    gate = np.asarray(cusum_gate(d["samples"], d["disagreement"], c.params()))
     rows = ["| seed | steps | live z | true id | max W new | gate open | ||m|| at end | ||m||^2/2 - cost - noise |",
             "|---|---|---|---|---|---|---|---|"]
     for s in range(d["z"].shape[0]):
