@@ -6,11 +6,13 @@ each step starts from, W [K_max + 1] (last: "new") and resid_mean m [D], with th
 true context id and the gate's inputs (the live CUSUM ensemble's disagreement and samples). It
 tables windows of --window steps: live and true context, the largest W of "new", the share of steps
 the gate was open, ||m|| at the window's end and what "new" under cusum.new_mode mean gains per
-step once m has settled on a steady shift mu of the standardized residuals,
-||m||^2 / 2 - new_cost - D / (2 (2 new_tau - 1)) (the last term: the running mean's own noise):
-above 0 for W to grow at all, above h / 200 for a change to be found within 200 steps.
+step on a steady shift mu of the standardized residuals, ||mu||^2 / 2 - new_cost - noise, with
+noise = D / (2 (2 new_tau - 1)) the running mean's own (its variance is 1 / (2 new_tau - 1) per
+output): above 0 for W to grow at all, above h / 200 for a change to be found within 200 steps.
+The table estimates it from the observed m, whose E||m||^2 = ||mu||^2 + 2 noise:
+||m||^2 / 2 - new_cost - 2 noise.
 
-    python -m benchmarks.closed_trace benchmarks/holds/wind_thesis_models_mean.yaml --seeds 0,1 --from 14000 --out runs/trace_mean.npz
+    python -m benchmarks.closed_trace benchmarks/holds/wind_thesis_models_mean.yaml --seeds 0,1 --from 10000 --out runs/trace_mean.npz
 """
 from __future__ import annotations
 
@@ -42,13 +44,13 @@ def trace(study_path: str, preset: str, seeds, overrides=None, algorithm: str | 
     state, parts, t0 = batch.init(), [], time.perf_counter()
     for n in chunk_sizes(0, cfg.n_episodes, cfg.chunk_episodes):
         state, m = batch.chunk(n)(state, batch.params)
-        tr = {k: np.asarray(v) for k, v in jax.device_get(m.trace).items()}
-        flat = {k: v.reshape((len(seeds), -1) + v.shape[3:]) for k, v in tr.items()}
+        tr = {k: np.asarray(v) for k, v in jax.device_get(m.trace).items()}  # [runs, episodes, steps, ...]
+        flat = {k: v.reshape((v.shape[0], -1) + v.shape[3:])[:len(seeds)] for k, v in tr.items()}  # no padding runs
         z = flat["z"][..., None]
         parts.append({**{k: flat[k] for k in FIELDS},
                       "disagreement": np.take_along_axis(flat["disagreement"], z, -1)[..., 0],
                       "samples": np.take_along_axis(flat["steps"], z, -1)[..., 0],
-                      "ret": np.asarray(jax.device_get(m.ret))})
+                      "ret": np.asarray(jax.device_get(m.ret))[:len(seeds)]})
         print(f"[closed_trace] {sum(p['z'].shape[1] for p in parts)} steps, "
               f"{time.perf_counter() - t0:.0f} s", flush=True)
     return cfg, {k: np.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
@@ -59,7 +61,7 @@ def windows(cfg, d: dict, window: int, start: int = 0) -> str:
     c = cfg.cusum
     noise = d["resid_mean"].shape[-1] / (2 * (2 * c.new_tau - 1))
     gate = np.asarray(cusum_gate(d["samples"], d["disagreement"], c.params()))
-    rows = ["| seed | steps | live z | true id | max W new | gate open | ||m|| at end | ||m||^2/2 - cost - noise |",
+    rows = ["| seed | steps | live z | true id | max W new | gate open | ||m|| at end | ||m||^2/2 - cost - 2 noise |",
             "|---|---|---|---|---|---|---|---|"]
     for s in range(d["z"].shape[0]):
         for t in range(start, d["z"].shape[1], window):
@@ -67,7 +69,7 @@ def windows(cfg, d: dict, window: int, start: int = 0) -> str:
             m = np.linalg.norm(d["resid_mean"][s, min(t + window, d["z"].shape[1]) - 1])
             rows.append(f"| {s} | {t}-{t + window} | {d['z'][s, t]} | {d['truth'][s, t]} | "
                         f"{d['W'][s, w, -1].max():.1f} | {gate[s, w].mean():.2f} | {m:.2f} | "
-                        f"{m * m / 2 - c.new_cost - noise:+.2f} |")
+                        f"{m * m / 2 - c.new_cost - 2 * noise:+.2f} |")
     return "\n".join(rows)
 
 

@@ -116,13 +116,14 @@ SHIPPED = sorted(p for d in ("experiments", "benchmarks/holds") for p in
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: f"{p.parent.name}/{p.name}")
 def test_every_shipped_study_builds_at_every_preset_it_gives_settings_for(path):
     """Each study file the project ships (experiments/, benchmarks/holds/) builds every algorithm's
-    config at the presets its overrides name (the quick one where it names none), as `experiment`
-    does before it compiles: steps, episode length and settings valid there."""
+    config at the quick and thesis presets (the CPU's default and the GPU's) and any other its
+    overrides name, as `experiment` does before it compiles: steps, episode length and settings
+    valid there."""
     from gmbcd_jax.experiments.study import _plan, study_contexts
     from gmbcd_jax.validation import load
     found = load(str(path))
     for study in getattr(found, "studies", (found,)):
         contexts = study_contexts(study)
-        for preset in study.overrides or ("quick",):
+        for preset in sorted({"quick", "thesis", *study.overrides}):
             plan = _plan(study, contexts, "unused", None, study.algorithms, None, preset, len(contexts))
             assert set(plan.cfgs) == set(study.algorithms)

@@ -34,7 +34,7 @@ def test_replay_equals_the_closed_loop_detector_until_its_first_switch():
         state, m = batch.chunk(cfg.chunk_episodes)(state, batch.params)
         parts.append(jax.tree.map(lambda x: np.asarray(x).reshape((len(runs), -1) + x.shape[3:]), m.trace))
     trace = {k: jnp.asarray(np.concatenate([p[k] for p in parts], 1)) for k in detector.TRACE_FIELDS}
-    W, m = (np.concatenate([p[k] for p in parts], 1) for k in ("W", "resid_mean"))
+    W, resid_mean = (np.concatenate([p[k] for p in parts], 1) for k in ("W", "resid_mean"))
     alarm, target, live = (np.asarray(x) for x in detector.replay_runs(trace, own, cfg.model.obs_dim))
     ev = jax.device_get(state.events)
     firsts = []
@@ -49,7 +49,8 @@ def test_replay_equals_the_closed_loop_detector_until_its_first_switch():
         assert np.all(live[r, r, :first + 1] == 0)
         # the trace's W is the state each step starts from: one clipped step below h, then reset
         assert LOOSE["h"] - LOOSE["llr_clip"] < W[r, step].max() <= LOOSE["h"]
-        assert not W[r, step + 1].any() and not m[r, step + 1].any()
+        if step + 1 < W.shape[1]:
+            assert not W[r, step + 1].any() and not resid_mean[r, step + 1].any()
         firsts.append(step)
     assert len(firsts) >= 3 and len(set(firsts)) > 1  # switches happened, not one trajectory's
 
@@ -282,7 +283,7 @@ def test_a_recording_without_changes_replays_to_false_alarms_alone(tmp_path):
 
 def test_the_closed_trace_tables_the_gate_share_and_the_mean_shifts_gain_per_step():
     """Two 4-step windows of a synthetic trace: the gate opens on samples > min_steps and
-    disagreement < gate; the gain is ||m||^2 / 2 - new_cost - D / (2 (2 new_tau - 1)), m at the
+    disagreement < gate; the gain is ||m||^2 / 2 - new_cost - 2 D / (2 (2 new_tau - 1)), m at the
     window's last step (new_tau 50, D = 18: noise 0.0909...)."""
     from benchmarks import closed_trace
     cfg = make_config("game_mbcd", "tiny", {"cusum": {"new_mode": "mean", "new_cost": 0.5, "new_tau": 50.0,
@@ -296,6 +297,6 @@ def test_the_closed_trace_tables_the_gate_share_and_the_mean_shifts_gain_per_ste
          "samples": np.array([[50, 150, 150, 150, 150, 150, 150, 150]]),
          "disagreement": np.array([[0.1, 0.1, 2.0, 0.5, 0.5, 0.5, 0.5, 3.0]])}
     rows = closed_trace.windows(cfg, d, 4).splitlines()[2:]
-    gain = 1.5 ** 2 / 2 - 0.5 - D / (2 * (2 * 50 - 1))
+    gain = 1.5 ** 2 / 2 - 0.5 - 2 * D / (2 * (2 * 50 - 1))
     assert rows[0] == f"| 0 | 0-4 | 0 | 0 | 0.0 | 0.50 | 1.50 | {gain:+.2f} |"
-    assert rows[1] == f"| 0 | 4-8 | 0 | 0 | 42.0 | 0.75 | 0.00 | {-0.5 - D / 198:+.2f} |"
+    assert rows[1] == f"| 0 | 4-8 | 0 | 0 | 42.0 | 0.75 | 0.00 | {-0.5 - 2 * D / 198:+.2f} |"

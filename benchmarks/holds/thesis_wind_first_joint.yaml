@@ -1,4 +1,4 @@
-# cycle's first three contexts (healthy, leg failure, -4 N wind; 7,000 steps each: the leg's and the wind's first visits) at the thesis preset, game_mbcd, 2 seeds, host physics, under the public code's joint larger-variance "new" (cusum.new_shift joint; the preset's other values; the mean shift's baseline, issue 32, docs/RESULTS.md "Detection"): the wind's first visit in 21K steps (episodes of 1000 steps at the thesis preset), for a short GPU hold.
+# healthy, the leg failure, then the -4 N wind on top of the leg failure (the third context keeps leg_factor 0, unlike cycle's third; 7,000 steps each: the leg's and the wind's first visits) at the thesis preset, game_mbcd, 2 seeds, host physics, under the public code's joint larger-variance "new" (cusum.new_shift joint; the preset's other values; the mean shift's baseline, issue 32, docs/RESULTS.md "Detection"): the wind's first visit in 21K steps (episodes of 1000 steps at the thesis preset), for a short GPU hold.
 name: thesis_wind_first_joint
 contexts:
   - {type: stationary, duration: 7000}
