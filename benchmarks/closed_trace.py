@@ -23,6 +23,7 @@ import time
 import jax
 import numpy as np
 
+from benchmarks.detector import per_step
 from gmbcd_jax.config import make_config, merge
 from gmbcd_jax.detection.cusum import cusum_gate
 from gmbcd_jax.envs import schedules
@@ -44,8 +45,7 @@ def trace(study_path: str, preset: str, seeds, overrides=None, algorithm: str | 
     state, parts, t0 = batch.init(), [], time.perf_counter()
     for n in chunk_sizes(0, cfg.n_episodes, cfg.chunk_episodes):
         state, m = batch.chunk(n)(state, batch.params)
-        tr = {k: np.asarray(v) for k, v in jax.device_get(m.trace).items()}  # [runs, episodes, steps, ...]
-        flat = {k: v.reshape((v.shape[0], -1) + v.shape[3:])[:len(seeds)] for k, v in tr.items()}  # no padding runs
+        flat = per_step(jax.device_get(m.trace), len(seeds))
         z = flat["z"][..., None]
         parts.append({**{k: flat[k] for k in FIELDS},
                       "disagreement": np.take_along_axis(flat["disagreement"], z, -1)[..., 0],

@@ -124,8 +124,7 @@ def record(algorithm: str, preset: str, families, seeds, steps: int, out: str, o
         state, m = batch.chunk(n)(state, batch.params)
         done += n
         m = jax.device_get(m)
-        parts.append({**{k: np.asarray(v).reshape((len(batch.seeds), -1) + v.shape[3:])
-                         for k, v in m.trace.items()},
+        parts.append({**per_step(m.trace, len(runs)),
                       **{k: np.asarray(getattr(m, k)) for k in EPISODE_FIELDS}})
         log(f"[detector] {done * cfg.episode_length} steps, {time.perf_counter() - t0:.0f} s")
     os.makedirs(out, exist_ok=True)
@@ -137,6 +136,12 @@ def record(algorithm: str, preset: str, families, seeds, steps: int, out: str, o
             "wall_s": round(time.perf_counter() - t0, 1)}
     with open(os.path.join(out, "meta.json"), "w") as f:
         json.dump(with_record(meta, earlier, mine), f, indent=1)
+
+
+def per_step(trace: dict, n_runs: int) -> dict:
+    """A chunk's trace, [runs, episodes, steps per episode, ...] per field, as [n_runs, steps, ...]:
+    the batch's first n_runs runs (BatchRun's padding runs dropped), episodes joined."""
+    return {k: np.asarray(v)[:n_runs].reshape((n_runs, -1) + np.shape(v)[3:]) for k, v in trace.items()}
 
 
 def with_record(meta: dict, earlier: list[dict], mine: dict) -> dict:

@@ -32,7 +32,7 @@ def test_replay_equals_the_closed_loop_detector_until_its_first_switch():
     state, parts = batch.init(), []
     for _ in range(cfg.n_episodes // cfg.chunk_episodes):
         state, m = batch.chunk(cfg.chunk_episodes)(state, batch.params)
-        parts.append(jax.tree.map(lambda x: np.asarray(x).reshape((len(runs), -1) + x.shape[3:]), m.trace))
+        parts.append(detector.per_step(m.trace, len(runs)))
     trace = {k: jnp.asarray(np.concatenate([p[k] for p in parts], 1)) for k in detector.TRACE_FIELDS}
     W, resid_mean = (np.concatenate([p[k] for p in parts], 1) for k in ("W", "resid_mean"))
     alarm, target, live = (np.asarray(x) for x in detector.replay_runs(trace, own, cfg.model.obs_dim))
@@ -300,3 +300,14 @@ def test_the_closed_trace_tables_the_gate_share_and_the_mean_shifts_gain_per_ste
     gain = 1.5 ** 2 / 2 - 0.5 - 2 * D / (2 * (2 * 50 - 1))
     assert rows[0] == f"| 0 | 0-4 | 0 | 0 | 0.0 | 0.50 | 1.50 | {gain:+.2f} |"
     assert rows[1] == f"| 0 | 4-8 | 0 | 0 | 42.0 | 0.75 | 0.00 | {-0.5 - 2 * D / 198:+.2f} |"
+
+
+def test_per_step_joins_a_chunks_episodes_and_drops_the_padding_runs():
+    """[runs 3 (the last a padding copy), episodes 2, steps 3, 2] -> [2, 6, 2], each run's steps in
+    order: run r's value at episode e, step j is 100 r + 10 e + j."""
+    r, e, j = np.meshgrid(np.arange(3), np.arange(2), np.arange(3), indexing="ij")
+    x = np.stack([100 * r + 10 * e + j] * 2, axis=-1)
+    out = detector.per_step({"x": x, "z": x[..., 0]}, 2)
+    want = np.array([[100 * run + 10 * ep + st for ep in range(2) for st in range(3)] for run in range(2)])
+    np.testing.assert_array_equal(out["z"], want)
+    np.testing.assert_array_equal(out["x"], np.stack([want] * 2, axis=-1))
