@@ -3,8 +3,7 @@
 Runs a study's contexts for one algorithm at a preset, the seeds as one vmapped batch, with
 `Config.trace_detection` (the detector decides: no oracle), and saves per seed and step the state
 each step starts from, W [K_max + 1] (last: "new") and resid_mean m [D], with the live slot z, the
-true context id and the gate's inputs (the live CUSUM ensemble's disagreement and samples); W and
-m are saved as float16, the table is drawn from the float32 values. It
+true context id and the gate's inputs (the live CUSUM ensemble's disagreement and samples). It
 tables windows of --window steps: live and true context, the largest W of "new", the share of steps
 the gate was open, ||m|| at the window's end and what "new" under cusum.new_mode mean gains per
 step on a steady shift mu of the standardized residuals, ||mu||^2 / 2 - new_cost - noise, with
@@ -33,8 +32,6 @@ from gmbcd_jax.trainer.runner import BatchRun, chunk_sizes
 from gmbcd_jax.validation import load_study
 
 FIELDS = ("W", "resid_mean", "z", "truth")
-HALF = ("W", "resid_mean")  # saved as float16 (3 significant digits): a 60K-step thesis trace of 2
-                            # seeds takes at most about 6 MB, so two fit one 16 MiB file of a GPU call
 
 
 def trace(study_path: str, preset: str, seeds, overrides=None, algorithm: str | None = None):
@@ -91,8 +88,7 @@ def main(argv=None) -> None:
     seeds = [int(s) for s in a.seeds.split(",")]
     cfg, d = trace(a.study, a.preset, seeds, set_overrides(a.set), a.algorithm)
     os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
-    np.savez_compressed(a.out, seeds=np.asarray(seeds),
-                        **{k: v.astype(np.float16) if k in HALF else v for k, v in d.items()})
+    np.savez_compressed(a.out, seeds=np.asarray(seeds), **d)
     print(windows(cfg, d, a.window, a.start))
 
 
