@@ -10,9 +10,12 @@ step on a steady shift mu of the standardized residuals, ||mu||^2 / 2 - new_cost
 noise = D / (2 (2 new_tau - 1)) the running mean's own (its variance is 1 / (2 new_tau - 1) per
 output): above 0 for W to grow at all, above h / 200 for a change to be found within 200 steps.
 The table estimates it from the observed m, whose E||m||^2 = ||mu||^2 + 2 noise:
-||m||^2 / 2 - new_cost - 2 noise.
+||m||^2 / 2 - new_cost - 2 noise. A second table shows the gate around every true change: the live
+slot's disagreement (median) and the gate's open share in the --window steps before it, in the
+first 300 steps after it and in the 700 after those, and the first switch after it.
 
     python -m benchmarks.closed_trace benchmarks/holds/wind_thesis_models_mean.yaml --seeds 0,1 --from 10000 --out runs/trace_mean.npz
+    python -m benchmarks.closed_trace benchmarks/holds/wind_thesis_models_mean.yaml --load runs/trace_mean.npz  # redraws the tables
 """
 from __future__ import annotations
 
@@ -34,13 +37,18 @@ from gmbcd_jax.validation import load_study
 FIELDS = ("W", "resid_mean", "z", "truth")
 
 
+def study_config(study_path: str, preset: str, overrides=None, algorithm: str | None = None):
+    """(study, the Config its run at the preset traces)."""
+    study = load_study(study_path)
+    over = merge(dict(study.overrides.get(preset, {}) or {}), overrides or {})
+    return study, make_config(algorithm or study.algorithms[0], preset,
+                              {**over, "total_steps": study.steps, "trace_detection": True})
+
+
 def trace(study_path: str, preset: str, seeds, overrides=None, algorithm: str | None = None):
     """(cfg, per-seed arrays [seeds, steps, ...] of FIELDS plus the live slot's disagreement and
     samples, and per-episode returns [seeds, episodes])."""
-    study = load_study(study_path)
-    over = merge(dict(study.overrides.get(preset, {}) or {}), overrides or {})
-    cfg = make_config(algorithm or study.algorithms[0], preset,
-                      {**over, "total_steps": study.steps, "trace_detection": True})
+    study, cfg = study_config(study_path, preset, overrides, algorithm)
     batch = BatchRun(cfg, schedules.from_contexts(study_contexts(study)), list(seeds))
     state, parts, t0 = batch.init(), [], time.perf_counter()
     for n in chunk_sizes(0, cfg.n_episodes, cfg.chunk_episodes):
@@ -73,6 +81,34 @@ def windows(cfg, d: dict, window: int, start: int = 0) -> str:
     return "\n".join(rows)
 
 
+CHANGE_SPANS = ((0, 300), (300, 1000))  # steps after a change the changes table splits
+
+
+def changes(cfg, d: dict, window: int, after=CHANGE_SPANS) -> str:
+    """The markdown table of the gate around every seed's true changes (where the true id moves):
+    the window before each and the spans `after` it."""
+    gate = np.asarray(cusum_gate(d["samples"], d["disagreement"], cfg.cusum.params()))
+    spans = [(-window, 0), *after]
+    head = " | ".join(f"{a:+d}..{b:+d}: disagreement, open" for a, b in spans)
+    rows = [f"| seed | change | true id | live z, its samples | {head} | first switch (step: from -> to) |",
+            "|---|---|---|---|" + "---|" * len(spans) + "---|"]
+    n = d["z"].shape[1]
+    for s in range(d["z"].shape[0]):
+        truth, z = d["truth"][s], d["z"][s]
+        at = np.flatnonzero(np.diff(truth)) + 1
+        for i, t in enumerate(at):
+            cells = []
+            for a, b in spans:
+                w = slice(max(t + a, 0), min(t + b, n))
+                cells.append(f"{np.median(d['disagreement'][s, w]):.2f}, {gate[s, w].mean():.2f}")
+            end = at[i + 1] if i + 1 < len(at) else n
+            moved = np.flatnonzero(z[t:end] != z[t - 1])
+            sw = f"{t + moved[0]}: {z[t - 1]} -> {z[t + moved[0]]}" if moved.size else "none"
+            rows.append(f"| {s} | {t} | {truth[t - 1]} -> {truth[t]} | {z[t - 1]}, {d['samples'][s, t - 1]} | "
+                        + " | ".join(cells) + f" | {sw} |")
+    return "\n".join(rows)
+
+
 def main(argv=None) -> None:
     from benchmarks.run import set_overrides
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -84,12 +120,21 @@ def main(argv=None) -> None:
     ap.add_argument("--window", type=int, default=250)
     ap.add_argument("--from", dest="start", type=int, default=0, help="first step tabled")
     ap.add_argument("--out", default=os.path.join("runs", "closed_trace.npz"))
+    ap.add_argument("--load", metavar="FILE.npz", help="table a saved trace (of this study, preset "
+                    "and --set) instead of running")
     a = ap.parse_args(argv)
-    seeds = [int(s) for s in a.seeds.split(",")]
-    cfg, d = trace(a.study, a.preset, seeds, set_overrides(a.set), a.algorithm)
-    os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
-    np.savez_compressed(a.out, seeds=np.asarray(seeds), **d)
+    if a.load:
+        cfg = study_config(a.study, a.preset, set_overrides(a.set), a.algorithm)[1]
+        with np.load(a.load) as f:
+            d = {k: f[k] for k in f.files}
+    else:
+        seeds = [int(s) for s in a.seeds.split(",")]
+        cfg, d = trace(a.study, a.preset, seeds, set_overrides(a.set), a.algorithm)
+        os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
+        np.savez_compressed(a.out, seeds=np.asarray(seeds), **d)
     print(windows(cfg, d, a.window, a.start))
+    print()
+    print(changes(cfg, d, a.window))
 
 
 if __name__ == "__main__":

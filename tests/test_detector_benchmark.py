@@ -302,6 +302,23 @@ def test_the_closed_trace_tables_the_gate_share_and_the_mean_shifts_gain_per_ste
     assert rows[1] == f"| 0 | 4-8 | 0 | 0 | 42.0 | 0.75 | 0.00 | {-0.5 - 2 * D / 198:+.2f} |"
 
 
+def test_the_closed_trace_tables_the_gate_around_each_true_change_and_its_first_switch():
+    """A synthetic trace, true id 0 -> 1 at step 4 and 1 -> 0 at step 8: per change the median
+    disagreement and the gate's open share (samples > 100, disagreement < 1) in the 2 steps before
+    it, the 2 after it and the 2 after those, and the first switch before the next change (the
+    first change's at step 6; none after the second, whose live slot stays 1; step 6 has 50 samples)."""
+    from benchmarks import closed_trace
+    cfg = make_config("game_mbcd", "tiny", {"cusum": {"min_steps": 100, "disagreement_gate": 1.0}})
+    dis = np.array([[0.1, 0.1, 0.2, 0.4, 3.0, 5.0, 0.6, 0.8, 0.1, 2.0, 0.3, 0.3]])
+    d = {"truth": np.array([[0, 0, 0, 0, 1, 1, 1, 1, 0, 0, 0, 0]]),
+         "z": np.array([[0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1]]),
+         "samples": np.array([[150] * 6 + [50, 150, 150, 150, 150, 150]]), "disagreement": dis}
+    rows = closed_trace.changes(cfg, d, 2, after=((0, 2), (2, 4))).splitlines()
+    assert rows[0].count("disagreement, open") == 3 and len(rows) == 4
+    assert rows[2] == "| 0 | 4 | 0 -> 1 | 0, 150 | 0.30, 1.00 | 4.00, 0.00 | 0.70, 0.50 | 6: 0 -> 1 |"
+    assert rows[3] == "| 0 | 8 | 1 -> 0 | 1, 150 | 0.70, 0.50 | 1.05, 0.50 | 0.30, 1.00 | none |"
+
+
 def test_per_step_joins_a_chunks_episodes_and_drops_the_padding_runs():
     """[runs 3 (the last a padding copy), episodes 2, steps 3, 2] -> [2, 6, 2], each run's steps in
     order: run r's value at episode e, step j is 100 r + 10 e + j."""
