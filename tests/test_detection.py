@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from gmbcd_jax.buffers import Transition, buffer_add_batch
-from gmbcd_jax.detection import (CusumConfig, context_log_likelihoods, cusum_update, detect_step,
-                                 evidence, library_init, live_slot, new_hypothesis_blocks,
-                                 record_transition, set_live_fields, set_live_slot, slot_init,
-                                 switch_context)
+from gmbcd_jax.detection import (CusumConfig, block_gaps, context_log_likelihoods, cusum_update,
+                                 detect_step, evidence, hypothesis_log_likelihoods, library_init,
+                                 live_slot, new_hypothesis_blocks, record_transition,
+                                 set_live_fields, set_live_slot, slot_init, switch_context)
 from gmbcd_jax.models.ensemble import (EnsembleConfig, EnsembleState, Normalizer, ensemble_init,
                                        gaussian_log_prob)
 from gmbcd_jax.validation import ConfigError
@@ -366,6 +366,17 @@ def test_the_mean_shift_new_hypothesis_detects_a_small_persistent_shift_at_the_c
     np.testing.assert_allclose(before.W[-1], W[j - 1], rtol=1e-4)
     _, ev_std = run_stream(lib, stream, m["fresh"], 100, params)
     assert not np.asarray(ev_std.switched).any() and float(np.max(ev_std.max_W)) == 0.0
+
+
+def test_the_mean_shift_new_hypothesis_without_residuals_names_the_field():
+    """hypothesis_log_likelihoods under new_mode "mean" needs resid and resid_mean: a ConfigError
+    naming cusum.new_mode (raised while tracing, so before any compilation); "std" takes the same call."""
+    mu, var = jnp.zeros((2, D)), jnp.ones((2, D))
+    ev, gap = evidence(jnp.zeros(D), mu, var), block_gaps(mu, var, 0)
+    with pytest.raises(ConfigError, match="cusum.new_mode.*resid"):
+        hypothesis_log_likelihoods(ev, gap, 0, BASE.params().replace(new_mode="mean"))
+    known, new = hypothesis_log_likelihoods(ev, gap, 0, BASE.params())
+    assert known.shape == (2,) and np.isfinite(float(new))
 
 
 # ---------------------------------------------------------------- library with real small ensembles

@@ -252,6 +252,9 @@ def hypothesis_log_likelihoods(ev: Evidence, gap, z, params: CusumParams, resid=
     gaps to the live slot z [K_max, 2] (block_gaps) and z, which the "new" hypothesis shifts; a
     block slot k shares with z (gap below shared_block) counts z's likelihood. new_mode "mean"
     also takes the live slot's standardized residuals [D] and their running mean [D]."""
+    if params.new_mode == "mean" and (resid is None or resid_mean is None):
+        raise ConfigError("cusum.new_mode", "mean", "needs the live slot's standardized residuals "
+                          "and their running mean (resid, resid_mean); 'std' and 'var' do not")
     live = jax.tree.map(lambda x: x[z], ev)
     shifted = (mean_shift_blocks(live.loglik, resid, resid_mean) if params.new_mode == "mean"
                else new_hypothesis_blocks(live, params.delta, params.new_mode))
