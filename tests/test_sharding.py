@@ -37,4 +37,5 @@ def test_sharded_runs_equal_single_device_runs_and_uneven_batches_are_padded(tmp
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     proc = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path)], env=env,
                           capture_output=True, text=True, timeout=1200)
-    assert "SHARDING-OK" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "SHARDING-OK" in proc.stdout, (f"exit status {proc.returncode} (negative: killed by that "
+                                          f"signal)\n" + proc.stdout[-3000:] + proc.stderr[-3000:])
