@@ -239,6 +239,31 @@ def test_revisits_follow_a_recycled_slot_and_unreached_changes_are_not_judged():
     assert cut["handled_right"][:2] == [1.0, 1.0] and all(math.isnan(h) for h in cut["handled_right"][2:])
     assert cut["handled_right_share"] == 1.0
     assert analysis.run_metrics(ep[ep["t_end"] <= 3200], ev, abab, window=500)["handled_right"][2] == 1.0
+    # nothing of the unreached change is reported, not even the last figures before the cut
+    assert not math.isnan(cut["pre_change_level"][2]) and not math.isnan(cut["drop"][2])
+    for key in ("pre_change_level", "drop", "recovery_steps", "eval_before_change"):
+        assert math.isnan(cut[key][3]), key
+
+
+def test_an_incomplete_run_reads_not_reached_at_the_changes_it_did_not_reach(written, tmp_path):
+    d, _ = written
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    (cut / "experiment.json").write_bytes((d / "experiment.json").read_bytes())
+    for f in d.glob("*.csv"):
+        df = pd.read_csv(f)
+        column = "step" if f.name == "events.csv" else ("t_end" if "t_end" in df.columns else "batch_end")
+        df[df[column] <= 3000].to_csv(cut / f.name, index=False)  # changes at 2000 (reached), 3500, 4500
+    s = analysis.summarize(cut)
+    g = s["algorithms"]["game_mbcd"]
+    assert g["steps_run"] == 3000 and g["drop"][0]["mean"] is not None
+    assert all(g[key][j]["mean"] is None for key in ("pre_change_level", "drop", "eval_before_change")
+               for j in (1, 2))
+    md = (cut / "summary.md").read_text()
+    assert "**Incomplete runs** (steps reached by every seed): game_mbcd 3000, pal 3000 of 6000" in md
+    rows = [line for line in md.splitlines() if line.startswith("| drift") or line.startswith("| abrupt")]
+    assert rows and all(("not reached" in r) == (" @ 2000 " not in r) for r in rows)
+    assert all("not detected" not in r and "not recovered" not in r for r in rows if " @ 2000 " not in r)
 
 
 def test_events_past_max_events_are_reported(written, tmp_path):

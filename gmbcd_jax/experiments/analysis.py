@@ -268,7 +268,10 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
     is_switch = ev_target != ev["source"].to_numpy(np.int64)
     was_new = ev["was_new"].to_numpy(bool)
     changes = change_points(contexts)
-    per_change = [drop_and_recovery(t_end, ret, c["step"], c["post_end"], k, n_post) for c in changes]
+    started = [bool(t_end.size) and t_end[-1] > c["step"] for c in changes]  # else no figure of it
+    nan3 = (math.nan,) * 3
+    per_change = [drop_and_recovery(t_end, ret, c["step"], c["post_end"], k, n_post) if ok else nan3
+                  for c, ok in zip(changes, started)]
     detections = [detection_delay(ev_step, ev_target, is_switch, c["step"], c["post_end"]) for c in changes]
     kinds = classify_switches(ev_step, changes, contexts, window, [d[1] for d in detections])[is_switch]
     reached = [t_end.size and t_end[-1] >= min(c["step"] + PROMPT_STEPS, c["post_end"]) for c in changes]
@@ -283,8 +286,9 @@ def run_metrics(episodes: pd.DataFrame, events: pd.DataFrame, contexts: Sequence
     before = lambda x, step: float(x[ev_t <= step][-1]) if np.any(ev_t <= step) else math.nan
     out = {
         "mean_return_per_context": mean_return_per_context(t_end, ret, contexts).tolist(),
-        "eval_before_change": [before(ev_ret, c["step"]) for c in changes],
-        "eval_velocity_before_change": [before(ev_vel, c["step"]) for c in changes],
+        "eval_before_change": [before(ev_ret, c["step"]) if ok else math.nan for c, ok in zip(changes, started)],
+        "eval_velocity_before_change": [before(ev_vel, c["step"]) if ok else math.nan
+                                        for c, ok in zip(changes, started)],
         "eval_final": float(ev_ret[-1]) if ev_ret.size else math.nan,
         "eval_velocity_final": float(ev_vel[-1]) if ev_vel.size else math.nan,
         "pre_change_level": [p[0] for p in per_change],
@@ -425,7 +429,8 @@ def markdown(summary: Mapping[str, Any]) -> str:
     short = [f"{a} {s['steps_run']}" for a, s in algs.items() if s["steps_run"] < (summary["steps"] or 0)]
     if short:
         lines += [f"**Incomplete runs** (steps reached by every seed): {', '.join(short)} of "
-                  f"{summary['steps']}; the figures below cover only those steps.", ""]
+                  f"{summary['steps']}; the figures below cover only those steps (a change after them: "
+                  "not reached).", ""]
 
     lost = [f"{a} seed {seed} {r['events_not_stored']}" for a, runs in summary.get("per_seed", {}).items()
             for seed, r in runs.items() if r.get("events_not_stored", 0) > 0]
@@ -440,10 +445,11 @@ def markdown(summary: Mapping[str, Any]) -> str:
         section(title, ["algorithm", "seeds"] + header,
                 [[a, str(s["n_seeds"])] + cells(s) for a, s in algs.items()])
 
-    def per_change(title, header, cells):  # one row per (change, algorithm)
+    def per_change(title, header, cells):  # one row per (change, algorithm); none past the steps run
         section(title, ["change", "algorithm", "seeds"] + header,
-                [[name, a, str(s["n_seeds"])] + cells(s, j) for j, name in enumerate(chg_names)
-                 for a, s in algs.items()])
+                [[name, a, str(s["n_seeds"])] + (cells(s, j) if chg[j]["step"] < s["steps_run"]
+                                                 else ["not reached"] * len(header))
+                 for j, name in enumerate(chg_names) for a, s in algs.items()])
 
     section("Mean return per true context",
             ["context"] + [f"{a} ({s['n_seeds']} seeds)" for a, s in algs.items()],
