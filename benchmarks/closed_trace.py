@@ -12,7 +12,9 @@ output): above 0 for W to grow at all, above h / 200 for a change to be found wi
 The table estimates it from the observed m, whose E||m||^2 = ||mu||^2 + 2 noise:
 ||m||^2 / 2 - new_cost - 2 noise. A second table shows the gate around every true change: the live
 slot's disagreement (median) and the gate's open share in the --window steps before it, in the
-first 300 steps after it and in the 700 after those, and the first switch after it.
+first 300 steps after it and in the 700 after those, and the first switch after it. A third
+shows where the evidence for "new" came from after every change: W of "new"'s moves on the open-gate
+steps split by the disagreement at --split (the public code's gate, 0.5, by default).
 
     python -m benchmarks.closed_trace benchmarks/holds/wind_thesis_models_mean.yaml --seeds 0,1 --from 10000 --out runs/trace_mean.npz
     python -m benchmarks.closed_trace benchmarks/holds/wind_thesis_models_mean.yaml --load runs/trace_mean.npz  # redraws the tables
@@ -25,11 +27,13 @@ import time
 
 import jax
 import numpy as np
+import pandas as pd
 
 from benchmarks.detector import per_step
 from gmbcd_jax.config import make_config, merge
 from gmbcd_jax.detection.cusum import cusum_gate
 from gmbcd_jax.envs import schedules
+from gmbcd_jax.experiments.analysis import PROMPT_STEPS, WINDOW_EPISODES, run_metrics
 from gmbcd_jax.experiments.study import study_contexts
 from gmbcd_jax.trainer.runner import BatchRun, chunk_sizes
 from gmbcd_jax.validation import load_study
@@ -109,6 +113,73 @@ def changes(cfg, d: dict, window: int, after=CHANGE_SPANS) -> str:
     return "\n".join(rows)
 
 
+def moves(cfg, d: dict, split: float, span: int = 1000) -> str:
+    """The markdown table of what W of "new" did on the open-gate steps after every seed's true
+    changes, until the first switch, the next change or `span` steps: the steps split by the live
+    slot's disagreement (below `split` or not), their count, the mean move of W on those where W
+    stays above 0 (the step's log-ratio, after costs and clip) and the share on which W rose."""
+    gate = np.asarray(cusum_gate(d["samples"], d["disagreement"], cfg.cusum.params()))
+    rows = [f"| seed | change | true id | open steps: disagreement < {split:g}, not | "
+            "W new's mean move where it stays > 0: below, not | W new rose: below, not |",
+            "|---|---|---|---|---|---|"]
+    n = d["z"].shape[1]
+    for s in range(d["z"].shape[0]):
+        truth, z, W = d["truth"][s], d["z"][s], d["W"][s, :, -1]
+        at = np.flatnonzero(np.diff(truth)) + 1
+        for i, t in enumerate(at):
+            end = min(t + span, at[i + 1] if i + 1 < len(at) else n, n - 1)
+            moved = np.flatnonzero(z[t:end + 1] != z[t - 1])
+            end = t + moved[0] - 1 if moved.size else end  # the switch's step resets W: left out
+            step = np.arange(t, max(end, t))
+            step = step[gate[s, step]]
+            below = d["disagreement"][s, step] < split
+            dW = W[step + 1] - W[step]
+            kept = (W[step] > 0) & (W[step + 1] > 0)
+            cells = [(below.sum(), (~below).sum()),
+                     [f"{dW[m].mean():+.2f}" if m.any() else "-" for m in (below & kept, ~below & kept)],
+                     [f"{(dW[m] > 0).mean():.2f}" if m.any() else "-" for m in (below, ~below)]]
+            rows.append(f"| {s} | {t} | {truth[t - 1]} -> {truth[t]} | "
+                        + " | ".join(f"{a}, {b}" for a, b in cells) + " |")
+    return "\n".join(rows)
+
+
+def trace_results(study, cfg, d: dict, s: int) -> tuple[pd.DataFrame, pd.DataFrame, list[dict]]:
+    """Seed s's trace as the run's tables: (episodes, events, true contexts); an event's step is
+    the transition that switched (z moves on the next step), as the trainer logs it."""
+    truth, z, n = d["truth"][s], d["z"][s], d["z"].shape[1]
+    start = np.cumsum([0] + [int(c["duration"]) for c in study_contexts(study)])[:-1]
+    contexts = [dict(index=i, type=c.get("type", "stationary"), start=int(a),
+                     end=int(a + c["duration"]), truth_id=int(truth[a]))
+                for i, (c, a) in enumerate(zip(study_contexts(study), start)) if a < n]
+    at = np.flatnonzero(np.diff(z)) + 1
+    seen = np.maximum.accumulate(np.r_[0, z[at]])  # the highest slot opened so far
+    events = pd.DataFrame({"step": at - 1, "source": z[at - 1], "target": z[at],
+                           "was_new": z[at] > seen[:-1], "full": False})
+    ret = d["ret"][s]
+    t_end = cfg.episode_length * np.arange(1, ret.size + 1)
+    episodes = pd.DataFrame({"t_end": t_end, "return": ret,
+                             "n_contexts": 1 + np.searchsorted(events["step"][events["was_new"]].to_numpy(), t_end)})
+    return episodes, events, contexts
+
+
+def detections(study, cfg, d: dict) -> str:
+    """The markdown table of every seed's switches and returns in the run summary's terms
+    (gmbcd_jax.experiments.analysis.run_metrics): each change's delay, false alarms, switches after
+    detection, changes handled right, contexts, AUC and final return (a delay counts to the
+    switching transition, a step before the second table's first switch, where z has moved)."""
+    rows = [f"| seed | delay per change (steps) | handled right (≤ {PROMPT_STEPS}) | false alarms | "
+            "switches after detection | contexts | AUC | final return |", "|---|---|---|---|---|---|---|---|"]
+    for s in range(d["z"].shape[0]):
+        episodes, events, contexts = trace_results(study, cfg, d, s)
+        m = run_metrics(episodes, events, contexts, WINDOW_EPISODES * cfg.episode_length)
+        delays = ", ".join("-" if np.isnan(x) else f"{x:.0f}" for x in m["detection_delay"])
+        right = [h for h in m["handled_right"] if not np.isnan(h)]
+        rows.append(f"| {s} | {delays} | {int(sum(right))} of {len(right)} | {m['false_alarms']} | "
+                    f"{m['switches_after_detection']} | {m['contexts_created']} | {m['auc']:,.0f} | "
+                    f"{m['final_return']:,.0f} |")
+    return "\n".join(rows)
+
+
 def main(argv=None) -> None:
     from benchmarks.run import set_overrides
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -120,11 +191,14 @@ def main(argv=None) -> None:
     ap.add_argument("--window", type=int, default=250)
     ap.add_argument("--from", dest="start", type=int, default=0, help="first step tabled")
     ap.add_argument("--out", default=os.path.join("runs", "closed_trace.npz"))
+    ap.add_argument("--split", type=float, default=0.5, help="disagreement that splits the "
+                    "open-gate steps after each change in the third table (default: the public "
+                    "code's gate)")
     ap.add_argument("--load", metavar="FILE.npz", help="table a saved trace (of this study, preset "
                     "and --set) instead of running")
     a = ap.parse_args(argv)
+    study, cfg = study_config(a.study, a.preset, set_overrides(a.set), a.algorithm)
     if a.load:
-        cfg = study_config(a.study, a.preset, set_overrides(a.set), a.algorithm)[1]
         with np.load(a.load) as f:
             d = {k: f[k] for k in f.files}
     else:
@@ -135,6 +209,10 @@ def main(argv=None) -> None:
     print(windows(cfg, d, a.window, a.start))
     print()
     print(changes(cfg, d, a.window))
+    print()
+    print(moves(cfg, d, a.split))
+    print()
+    print(detections(study, cfg, d))
 
 
 if __name__ == "__main__":

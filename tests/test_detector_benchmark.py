@@ -319,6 +319,49 @@ def test_the_closed_trace_tables_the_gate_around_each_true_change_and_its_first_
     assert rows[3] == "| 0 | 8 | 1 -> 0 | 1, 150 | 0.70, 0.50 | 1.05, 0.50 | 0.30, 1.00 | none |"
 
 
+def test_the_closed_trace_tables_w_news_moves_after_each_change_split_by_the_disagreement():
+    """A synthetic trace, true id 0 -> 1 at step 4 (switch processed at step 8) and 1 -> 0 at step 10:
+    the open-gate steps (samples > 100, disagreement < 1) from the change to the step before the
+    switch's, split at disagreement 0.5: steps 4 and 7 below (moves +3 from 0, not kept, and +5),
+    step 6 above (-2); step 5's gate is shut (50 samples). The second change has no open step."""
+    from benchmarks import closed_trace
+    cfg = make_config("game_mbcd", "tiny", {"cusum": {"min_steps": 100, "disagreement_gate": 1.0}})
+    K = cfg.k_max
+    W = np.zeros((1, 12, K + 1))
+    W[0, 4:10, -1] = [0.0, 3.0, 3.0, 1.0, 6.0, 0.0]
+    W[0, 5:9, 0] = 50.0  # a known hypothesis's W is not tabled
+    d = {"W": W, "truth": np.array([[0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 0, 0]]),
+         "z": np.array([[0] * 9 + [1] * 3]),
+         "samples": np.array([[150] * 5 + [50] + [150] * 6]),
+         "disagreement": np.array([[0.1] * 4 + [0.2, 0.2, 0.8, 0.3, 0.3, 0.1, 2.0, 2.0]])}
+    rows = closed_trace.moves(cfg, d, 0.5).splitlines()
+    assert "disagreement < 0.5" in rows[0] and len(rows) == 4
+    assert rows[2] == "| 0 | 4 | 0 -> 1 | 2, 1 | +5.00, -2.00 | 1.00, 0.00 |"
+    assert rows[3] == "| 0 | 10 | 1 -> 0 | 0, 0 | -, - | -, - |"
+
+
+def test_the_closed_trace_scores_its_switches_as_the_run_summary_does(tmp_path):
+    """Healthy 8 steps, the leg failure 8, healthy 20 (episodes of 2 steps: a switch more than 10
+    steps after the last change is a false alarm). The trace's z moves a step after the switching
+    transition: a new context logged at step 9 (delay 1, right), context 0 recalled at 17 (delay 1,
+    right), then context 1 at 30 (14 steps after the change: a false alarm)."""
+    from benchmarks import closed_trace
+    (tmp_path / "s.yaml").write_text(
+        "name: s\nalgorithms: [game_mbcd]\nseeds: 1\nsteps: 36\ncontexts:\n"
+        "  - {type: stationary, duration: 8}\n  - {type: stationary, duration: 8, leg_factor: 0.0}\n"
+        "  - {type: stationary, duration: 20}\n")
+    study, cfg = closed_trace.study_config(str(tmp_path / "s.yaml"), "tiny", {"env": {"episode_length": 2}, "metrics_block": 1})
+    z = np.array([[0] * 10 + [1] * 8 + [0] * 13 + [1] * 5])
+    ret = -np.arange(18.0)[None]
+    d = {"z": z, "truth": np.array([[0] * 8 + [1] * 8 + [0] * 20]), "ret": ret}
+    episodes, events, contexts = closed_trace.trace_results(study, cfg, d, 0)
+    assert events["step"].tolist() == [9, 17, 30] and events["was_new"].tolist() == [True, False, False]
+    assert [c["truth_id"] for c in contexts] == [0, 1, 0] and episodes["n_contexts"].tolist()[-1] == 2
+    rows = closed_trace.detections(study, cfg, d).splitlines()
+    auc, final = ret.sum(), ret[0, -5:].mean()
+    assert rows[2] == f"| 0 | 1, 1 | 2 of 2 | 1 | 0 | 2 | {auc:,.0f} | {final:,.0f} |"
+
+
 def test_per_step_joins_a_chunks_episodes_and_drops_the_padding_runs():
     """[runs 3 (the last a padding copy), episodes 2, steps 3, 2] -> [2, 6, 2], each run's steps in
     order: run r's value at episode e, step j is 100 r + 10 e + j."""
