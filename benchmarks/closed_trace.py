@@ -33,8 +33,8 @@ from benchmarks.detector import per_step
 from gmbcd_jax.config import make_config, merge
 from gmbcd_jax.detection.cusum import cusum_gate
 from gmbcd_jax.envs import schedules
-from gmbcd_jax.experiments.analysis import PROMPT_STEPS, WINDOW_EPISODES, run_metrics
-from gmbcd_jax.experiments.study import study_contexts
+from gmbcd_jax.experiments.analysis import PROMPT_STEPS, WINDOW_EPISODES, run_metrics, true_contexts
+from gmbcd_jax.experiments.study import context_rows, study_contexts
 from gmbcd_jax.trainer.runner import BatchRun, chunk_sizes
 from gmbcd_jax.validation import load_study
 
@@ -49,10 +49,9 @@ def study_config(study_path: str, preset: str, overrides=None, algorithm: str | 
                               {**over, "total_steps": study.steps, "trace_detection": True})
 
 
-def trace(study_path: str, preset: str, seeds, overrides=None, algorithm: str | None = None):
-    """(cfg, per-seed arrays [seeds, steps, ...] of FIELDS plus the live slot's disagreement and
-    samples, and per-episode returns [seeds, episodes])."""
-    study, cfg = study_config(study_path, preset, overrides, algorithm)
+def trace(study, cfg, seeds) -> dict:
+    """Per-seed arrays [seeds, steps, ...] of FIELDS plus the live slot's disagreement and samples,
+    and per-episode returns [seeds, episodes], of the study run under cfg (study_config)."""
     batch = BatchRun(cfg, schedules.from_contexts(study_contexts(study)), list(seeds))
     state, parts, t0 = batch.init(), [], time.perf_counter()
     for n in chunk_sizes(0, cfg.n_episodes, cfg.chunk_episodes):
@@ -65,7 +64,7 @@ def trace(study_path: str, preset: str, seeds, overrides=None, algorithm: str | 
                       "ret": np.asarray(jax.device_get(m.ret))[:len(seeds)]})
         print(f"[closed_trace] {sum(p['z'].shape[1] for p in parts)} steps, "
               f"{time.perf_counter() - t0:.0f} s", flush=True)
-    return cfg, {k: np.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
+    return {k: np.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
 
 
 def windows(cfg, d: dict, window: int, start: int = 0) -> str:
@@ -143,14 +142,16 @@ def moves(cfg, d: dict, split: float, span: int = 1000) -> str:
     return "\n".join(rows)
 
 
-def trace_results(study, cfg, d: dict, s: int) -> tuple[pd.DataFrame, pd.DataFrame, list[dict]]:
-    """Seed s's trace as the run's tables: (episodes, events, true contexts); an event's step is
-    the transition that switched (z moves on the next step), as the trainer logs it."""
-    truth, z, n = d["truth"][s], d["z"][s], d["z"].shape[1]
-    start = np.cumsum([0] + [int(c["duration"]) for c in study_contexts(study)])[:-1]
-    contexts = [dict(index=i, type=c.get("type", "stationary"), start=int(a),
-                     end=int(a + c["duration"]), truth_id=int(truth[a]))
-                for i, (c, a) in enumerate(zip(study_contexts(study), start)) if a < n]
+def study_true_contexts(study) -> list[dict]:
+    """The study's true contexts as a run's analysis reads them from experiment.json."""
+    contexts = study_contexts(study)
+    return true_contexts({"contexts": context_rows(contexts, schedules.from_contexts(contexts))})
+
+
+def trace_results(cfg, d: dict, s: int) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Seed s's trace as the run's tables (episodes, events); an event's step is the transition
+    that switched (z moves on the next step), as the trainer logs it."""
+    z = d["z"][s]
     at = np.flatnonzero(np.diff(z)) + 1
     seen = np.maximum.accumulate(np.r_[0, z[at]])  # the highest slot opened so far
     events = pd.DataFrame({"step": at - 1, "source": z[at - 1], "target": z[at],
@@ -159,7 +160,7 @@ def trace_results(study, cfg, d: dict, s: int) -> tuple[pd.DataFrame, pd.DataFra
     t_end = cfg.episode_length * np.arange(1, ret.size + 1)
     episodes = pd.DataFrame({"t_end": t_end, "return": ret,
                              "n_contexts": 1 + np.searchsorted(events["step"][events["was_new"]].to_numpy(), t_end)})
-    return episodes, events, contexts
+    return episodes, events
 
 
 def detections(study, cfg, d: dict) -> str:
@@ -169,8 +170,9 @@ def detections(study, cfg, d: dict) -> str:
     switching transition, a step before the second table's first switch, where z has moved)."""
     rows = [f"| seed | delay per change (steps) | handled right (≤ {PROMPT_STEPS}) | false alarms | "
             "switches after detection | contexts | AUC | final return |", "|---|---|---|---|---|---|---|---|"]
+    contexts = study_true_contexts(study)
     for s in range(d["z"].shape[0]):
-        episodes, events, contexts = trace_results(study, cfg, d, s)
+        episodes, events = trace_results(cfg, d, s)
         m = run_metrics(episodes, events, contexts, WINDOW_EPISODES * cfg.episode_length)
         delays = ", ".join("-" if np.isnan(x) else f"{x:.0f}" for x in m["detection_delay"])
         right = [h for h in m["handled_right"] if not np.isnan(h)]
@@ -203,7 +205,7 @@ def main(argv=None) -> None:
             d = {k: f[k] for k in f.files}
     else:
         seeds = [int(s) for s in a.seeds.split(",")]
-        cfg, d = trace(a.study, a.preset, seeds, set_overrides(a.set), a.algorithm)
+        d = trace(study, cfg, seeds)
         os.makedirs(os.path.dirname(a.out) or ".", exist_ok=True)
         np.savez_compressed(a.out, seeds=np.asarray(seeds), **d)
     print(windows(cfg, d, a.window, a.start))

@@ -349,14 +349,16 @@ def test_the_closed_trace_scores_its_switches_as_the_run_summary_does(tmp_path):
     (tmp_path / "s.yaml").write_text(
         "name: s\nalgorithms: [game_mbcd]\nseeds: 1\nsteps: 36\ncontexts:\n"
         "  - {type: stationary, duration: 8}\n  - {type: stationary, duration: 8, leg_factor: 0.0}\n"
-        "  - {type: stationary, duration: 20}\n")
+        "  - {type: stationary, duration: 20, leg_factor: 1.0}\n")
     study, cfg = closed_trace.study_config(str(tmp_path / "s.yaml"), "tiny", {"env": {"episode_length": 2}, "metrics_block": 1})
     z = np.array([[0] * 10 + [1] * 8 + [0] * 13 + [1] * 5])
     ret = -np.arange(18.0)[None]
     d = {"z": z, "truth": np.array([[0] * 8 + [1] * 8 + [0] * 20]), "ret": ret}
-    episodes, events, contexts = closed_trace.trace_results(study, cfg, d, 0)
+    episodes, events = closed_trace.trace_results(cfg, d, 0)
     assert events["step"].tolist() == [9, 17, 30] and events["was_new"].tolist() == [True, False, False]
-    assert [c["truth_id"] for c in contexts] == [0, 1, 0] and episodes["n_contexts"].tolist()[-1] == 2
+    contexts = closed_trace.study_true_contexts(study)
+    assert [(c["start"], c["end"], c["truth_id"]) for c in contexts] == [(0, 8, 0), (8, 16, 1), (16, 36, 0)]
+    assert episodes["n_contexts"].tolist()[-1] == 2
     rows = closed_trace.detections(study, cfg, d).splitlines()
     auc, final = ret.sum(), ret[0, -5:].mean()
     assert rows[2] == f"| 0 | 1, 1 | 2 of 2 | 1 | 0 | 2 | {auc:,.0f} | {final:,.0f} |"

@@ -312,14 +312,19 @@ def _clear(d: str) -> None:
             os.remove(e.path)
 
 
-def _experiment(plan: _Plan, preset: str) -> dict:
-    """The study, its true contexts and the configs of the algorithms of this invocation."""
-    scn = plan.scenario
+def context_rows(contexts: list, scn) -> list[dict]:
+    """experiment.json's "contexts": each context's type, duration, values, start and truth id,
+    from the study's contexts and their schedule (schedules.from_contexts)."""
     values, starts, truth = (np.asarray(x) for x in (scn.values, scn.start, scn.truth_id))
-    rows = [{"type": c.get("type", "stationary"), "duration": int(c["duration"]),
+    return [{"type": c.get("type", "stationary"), "duration": int(c["duration"]),
              "leg_factor": float(values[i, 0]), "target_velocity": float(values[i, 1]),
              "wind": float(values[i, 2]), "start": int(starts[i]), "truth_id": int(truth[i])}
-            for i, c in enumerate(plan.contexts)]
+            for i, c in enumerate(contexts)]
+
+
+def _experiment(plan: _Plan, preset: str) -> dict:
+    """The study, its true contexts and the configs of the algorithms of this invocation."""
+    rows = context_rows(plan.contexts, plan.scenario)
     return {"name": plan.study.name, "algorithms": [], "seeds": {}, "cards": {}, "steps": plan.steps,
             "preset": preset, "episode_length": next(iter(plan.cfgs.values())).episode_length,
             "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
