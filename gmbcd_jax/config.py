@@ -49,7 +49,8 @@ class ScheduleConfig:
     clock: "global" trains when the run's step count t is a multiple of F (thesis Algorithms
       2-4, `t mod F = 0`), so runs whose live contexts share an F train at the same steps and a
       batch of seeds stays in step after context switches; "context" trains once the live
-      context has collected F samples since its last training.
+      context has collected F samples since its last training. Traced (TrainParams.context_clock):
+      one compilation serves both.
     """
     f_bounds: Sequence[int] = (250, 5000, 20000, 40000)
     f_values: Sequence[int] = (10, 100, 175, 250, 500)

@@ -1,4 +1,5 @@
-"""Runs sharded over several devices (4 forced CPU devices, in a subprocess) equal one-device runs."""
+"""Runs sharded over several devices (4 forced CPU devices, in a subprocess) equal one-device runs
+(the tiny preset's host physics: one callback steps every device's envs)."""
 import os
 import subprocess
 import sys
@@ -12,7 +13,7 @@ SCRIPT = textwrap.dedent("""
     from gmbcd_jax.trainer import runner
     assert len(jax.devices()) == 4, jax.devices()
     out = sys.argv[1]
-    cfg = make_config("pal", "tiny", {"total_steps": 400, "chunk_episodes": 2, "env": {"physics": "mjx"}})
+    cfg = make_config("pal", "tiny", {"total_steps": 400, "chunk_episodes": 2})
     scn = schedules.from_contexts([{"duration": 200}, {"duration": 200, "target_velocity": 3.0}])
     sharded = runner.run(cfg, scn, [0, 1, 2, 3], out + "/sharded", progress=False)
     leaf = sharded.state.lib.slots.agent.log_alpha
@@ -23,7 +24,7 @@ SCRIPT = textwrap.dedent("""
     # same per-device batch (one run a device): identical results, the padding run unreported
     assert sorted({r["seed"] for r in rows["padded"]}) == ["0", "1", "2"]
     assert rows["padded"] == [r for r in rows["sharded"] if r["seed"] != "3"]
-    # one device, four runs: other kernels, so float32 rounding differs and grows through the
+    # one device, four runs: other kernels, so float32 rounding may differ and grow through the
     # chaotic contact dynamics; the work schedule and the layout of the results are the same
     cols = ["seed", "episode", "t_end", "n_fits", "n_rollouts", "n_sac_updates", "nonfinite"]
     assert [[r[c] for c in cols] for r in rows["single"]] == [[r[c] for c in cols] for r in rows["sharded"]]

@@ -227,43 +227,54 @@ def _reference_schedule(cfg, events, total: int) -> dict:
     return out
 
 
-@pytest.mark.parametrize("algo,clock", [("game_mbcd", "global"), ("game_mbcd", "context"), ("mbcd", "global")])
-def test_training_periods_follow_the_schedule_across_switches(algo, clock, tmp_path):
+def _context_clock_for_last(n):
+    """tune for runner.run: the last n runs train on the context clock (a traced flag)."""
+    return lambda p: p.replace(context_clock=p.context_clock.at[-n:].set(True))
+
+
+@pytest.mark.parametrize("algo", ["game_mbcd", "mbcd"])
+def test_training_periods_follow_the_schedule_across_switches(algo, tmp_path):
     """Under either clock the fits, rollouts (with their horizon) and SAC updates land where a
     numpy replay of the run's switch log puts them: a new context continues the schedule from
     new_context_steps (its first rollout as soon as it holds learning_starts samples), and mbcd
-    trains at once on a recall."""
+    trains at once on a recall. game_mbcd's batch runs seeds 0 and 1 on the global clock and again
+    on the context clock: one compilation serves both."""
     scheduled = {k: v for k, v in SCHEDULED.items() if algo == "game_mbcd" or k != "new_context_steps"}
-    cfg = make_config(algo, "tiny", {**SWITCHY, "schedule": {**SWITCHY["schedule"], **scheduled, "clock": clock}})
+    cfg = make_config(algo, "tiny", {**SWITCHY, "schedule": {**SWITCHY["schedule"], **scheduled}})
     assert (cfg.schedule.new_context_steps, cfg.schedule.train_on_recall) == ((250, False) if algo == "game_mbcd" else (0, True))
-    res = runner.run(cfg, schedules.from_contexts(ALTERNATING), [0, 1], str(tmp_path), progress=False)
-    rows = _rows(tmp_path / "episodes.csv")
+    clocks = ["global", "global"] + (["context", "context"] if algo == "game_mbcd" else [])
+    dirs = [str(tmp_path / c) for c in clocks]
+    res = runner.run(cfg, schedules.from_contexts(ALTERNATING), [0, 1, 0, 1][:len(clocks)], str(tmp_path),
+                     progress=False, run_dirs=dirs, tune=_context_clock_for_last(2) if algo == "game_mbcd" else None)
     per_ep = lambda x: list(x.reshape(-1, EP).sum(1))
-    early, recalls = [], []
-    for r in range(2):
+    early, recalls, fits = [], [], {}
+    for r, clock in enumerate(clocks):
+        run_cfg = dataclasses.replace(cfg, schedule=dataclasses.replace(cfg.schedule, clock=clock))
         events = jax.tree.map(lambda x: np.asarray(x)[r], res.state.events)
         n = int(events.n)
         assert n < cfg.max_events and int(events.was_new[:n].sum()) == cfg.k_max - 1
-        ref = _reference_schedule(cfg, events, cfg.total_steps)
-        mine = [x for x in rows if x["seed"] == str(r)]
+        ref = _reference_schedule(run_cfg, events, cfg.total_steps)
+        mine = [x for x in _rows(tmp_path / clock / "episodes.csv") if x["seed"] == str(r % 2)]
         assert [int(x["n_fits"]) for x in mine] == per_ep(ref["fits"])
         assert [int(x["n_rollouts"]) for x in mine] == per_ep(ref["rollouts"])
         assert [int(x["n_sac_updates"]) for x in mine] == per_ep(ref["sac"])
         np.testing.assert_allclose([float(x["horizon"]) for x in mine],
                                    [h / max(k, 1) for h, k in zip(per_ep(ref["horizon"]), per_ep(ref["rollouts"]))],
                                    rtol=1e-6)
+        fits[r] = np.flatnonzero(ref["fits"])
         first_new = int(events.step[np.flatnonzero(events.was_new[:n])[0]])
         early += [t for t in np.flatnonzero(ref["rollouts"]) if t >= first_new
                   and ref["live_steps"][t] < cfg.schedule.rollout_start]
         recalls += [int(t) for t, new, full in zip(events.step[:n], events.was_new[:n], events.full[:n])
                     if not new and not full]
         if algo == "mbcd":  # the recall rule moved fits: without it the replay disagrees
-            off = _reference_schedule(dataclasses.replace(cfg, schedule=dataclasses.replace(
-                cfg.schedule, train_on_recall=False)), events, cfg.total_steps)
+            off = _reference_schedule(dataclasses.replace(run_cfg, schedule=dataclasses.replace(
+                run_cfg.schedule, train_on_recall=False)), events, cfg.total_steps)
             assert per_ep(off["fits"]) != per_ep(ref["fits"])
     assert recalls, "no recall happened"
-    if algo == "game_mbcd":  # the situation arose: a new context rolled out from its first samples
-        assert early
+    if algo == "game_mbcd":  # the situation arose: a new context rolled out from its first samples,
+        assert early          # and the two clocks put the fits of some run at other steps
+        assert any(not np.array_equal(fits[r], fits[r + 2]) for r in (0, 1))
     else:  # mbcd: a new context's fresh model waits for rollout_start samples; a recall fits at once
         assert not early
 

@@ -58,6 +58,7 @@ class TrainParams:
     random_steps: jax.Array
     horizon_ramp: jax.Array  # [2] context samples: M2AC horizon 1 at the first, H from the second
     sac_every: jax.Array     # SAC's own period in env steps (with schedule.sac_every > 0)
+    context_clock: jax.Array  # schedule.clock == "context" (else the global clock)
 
 
 @struct.dataclass
@@ -213,7 +214,7 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
             new_context_steps=jnp.int32(sched.new_context_steps), real_ratio=jnp.float32(sched.real_ratio),
             learning_starts=jnp.int32(sched.learning_starts), random_steps=jnp.int32(sched.random_steps),
             horizon_ramp=jnp.asarray(sched.horizon_ramp, jnp.int32),
-            sac_every=jnp.int32(max(sched.sac_every, 1)))
+            sac_every=jnp.int32(max(sched.sac_every, 1)), context_clock=jnp.bool_(sched.clock == "context"))
 
     def init(key: jax.Array, scenario: Scenario) -> RunState:
         k_env, k_roll, k_cusum, k_sac, k_spare, key = jax.random.split(key, 6)
@@ -371,7 +372,7 @@ def make_train(cfg: Config, batch_axis: str | None = None) -> Trainer:
         rs = rs.replace(key=key, t=rs.t + 1, env_state=env_state, lib=lib, sim=sim,
                         record=record, slot_truth=slot_truth, events=events, acc=acc)
         f = schedule_value(p.f_bounds, p.f_values, schedule_counter(lib))
-        due = rs.t % f == 0 if sched.clock == "global" else lib.slots.since_train[lib.z] >= f
+        due = jnp.where(p.context_clock, lib.slots.since_train[lib.z] >= f, rs.t % f == 0)
         if sched.train_on_recall:
             due = due | recalled
         rs = jax.lax.cond(any_run(due), lambda r: _select(due, train_period(r, p, due), r),
