@@ -44,7 +44,7 @@ def _base_rollout(key, actions):
 
 
 def test_shapes_and_dt(env):
-    s = env.reset(jax.random.key(0))
+    s = jax.jit(env.reset)(jax.random.key(0))  # jitted: MJX's reset op by op takes a minute on a CPU
     assert s.obs.shape == (17,) and env.act_dim == 6
     assert env.dt == pytest.approx(0.05)
 
@@ -224,7 +224,7 @@ def test_fixed_solver_loops_match_mjx_without_data_dependent_control_flow(env):
     assert CFG.solver_loops == "mjx"
     fixed_env = NonStationaryHalfCheetah(EnvConfig(solver_loops="scan"))
     params = EnvParams.default()
-    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(7), 3))
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(7), 3))
     acts = jax.random.uniform(jax.random.key(8), (STEPS, 3, 6), minval=-1, maxval=1)
 
     def rollout(e):

@@ -54,7 +54,7 @@ def test_evaluation_is_the_policy_on_the_env_deterministic_and_full_length():
         assert [e["steps"] for e in run["evals"]] == [100, 200] and len(run["train_returns"]) == 2
         assert run["evals"][-1]["length"] == n
         np.testing.assert_allclose(run["evals"][-1]["return"], r.sum(), rtol=1e-6)
-    start = jax.device_get(ours.batch.trainer.env.reset(key).pipeline_state)
+    start = jax.device_get(jax.jit(ours.batch.trainer.env.reset)(key).pipeline_state)
     policies = jax.device_get(jax.vmap(lambda lib: live_slot(lib).agent.policy_params)(state.lib))
     for i in range(2):
         policy = jax.tree.map(lambda x: x[i], policies)

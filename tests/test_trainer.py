@@ -320,13 +320,13 @@ def test_baselines_run_end_to_end(algo, tmp_path):
 def test_vmapped_seeds_equal_separate_runs_and_resume_is_exact(tmp_path):
     """The trainer on MJX's physics (the accelerator default; the tiny preset's other tests use
     MuJoCo's C engine): vmapped seeds are independent, a resumed run is bit-exact."""
-    cfg = make_config("game_mbcd", "tiny", {"total_steps": 1000, "env": {"physics": "mjx"}})
-    scn = schedules.builtin("abrupt_vel", 1000)
+    cfg = make_config("game_mbcd", "tiny", {"total_steps": 600, "chunk_episodes": 2, "env": {"physics": "mjx"}})
+    scn = schedules.builtin("abrupt_vel", 600)
     both = runner.run(cfg, scn, [0, 1], str(tmp_path / "both"), progress=False)
     part = runner.run(cfg, scn, [0, 1], str(tmp_path / "part"), progress=False, max_chunks=1)
-    assert part.episodes_done == 5
+    assert part.episodes_done == 2
     resumed = runner.run(cfg, scn, [0, 1], str(tmp_path / "part"), progress=False, resume=True)
-    assert resumed.resumed_from == 5
+    assert resumed.resumed_from == 2
     for a, b in zip(jax.tree.leaves(both.state), jax.tree.leaves(resumed.state)):
         if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key):
             a, b = jax.random.key_data(a), jax.random.key_data(b)
@@ -343,7 +343,7 @@ def test_vmapped_seeds_equal_separate_runs_and_resume_is_exact(tmp_path):
     assert [r["return"] for r in seed7] != [r["return"] for r in lane0("other")]
     del other
     # a different scenario of the same shape reuses the compiled chunk
-    batch = runner.BatchRun(cfg, schedules.from_contexts([{"duration": 300}, {"duration": 700, "leg_factor": 0.0}]), [0, 1])
+    batch = runner.BatchRun(cfg, schedules.from_contexts([{"duration": 200}, {"duration": 400, "leg_factor": 0.0}]), [0, 1])
     chunk = batch.chunk(cfg.chunk_episodes)
     before = chunk._cache_size()
     chunk(batch.init(), batch.params)
