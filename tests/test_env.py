@@ -280,7 +280,7 @@ def test_mujoco_c_physics_is_mujocos_c_step_in_the_jitted_scan(env):
         step = jax.vmap(e.step)
         return jax.jit(lambda s, a: jax.lax.scan(lambda s, a: (step(s, a, params)[0],) * 2, s,
                                                  a)[1].obs)
-    states = jax.vmap(host_env.reset)(keys)
+    states = jax.jit(jax.vmap(host_env.reset))(keys)
     obs = np.asarray(rollout(host_env)(states, acts))
     for i in range(3):
         ps_i = jax.tree.map(lambda x: x[i], states.pipeline_state)
@@ -288,7 +288,7 @@ def test_mujoco_c_physics_is_mujocos_c_step_in_the_jitted_scan(env):
         np.testing.assert_array_equal(obs[:, i], _host_reference(host_env, ps_i, acts[:, i], p_i))
 
     one_step = lambda e, s: jax.jit(jax.vmap(e.step))(s, acts[0], params)[0].obs
-    mjx_states = jax.vmap(env.reset)(keys)
+    mjx_states = jax.jit(jax.vmap(env.reset))(keys)
     np.testing.assert_array_equal(states.obs, mjx_states.obs)  # brax's reset, without MJX
     for name in ("qpos", "qvel", "qacc_warmstart"):
         np.testing.assert_array_equal(getattr(states.pipeline_state, name),
