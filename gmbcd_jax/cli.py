@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import json
 import logging
 import os
 import sys
@@ -59,7 +60,10 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--verbose", action="store_true", help="show third-party warnings and messages")
     r = sub.add_parser("results", help="merge the algorithms' saved metrics and re-draw figures and tables")
     r.add_argument("name", metavar="NAME", help="a study name (results/<name>) or a results directory")
-    r.add_argument("--out", help="results directory (default results/<name>)")
+    r.add_argument("--out", help="results directory (default results/<name>; with --steps, the new "
+                   "folder of the cut)")
+    r.add_argument("--steps", type=int, help="summarize only every run's first N env steps (a multiple "
+                   "of the episode length), into --out, a new folder: runs compared at one horizon")
     r.add_argument("--verbose", action="store_true", help="show third-party warnings and messages")
     sub.add_parser("list", help="list the built-in studies (and suites) with what each runs")
     j = sub.add_parser("jobs", help="the thesis suite's GPU jobs (experiments/jobs.tsv): done/total "
@@ -80,6 +84,22 @@ def _enable_compilation_cache() -> None:
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                           os.path.join(os.path.expanduser("~"), ".cache", "gmbcd_jax", "xla"))
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "2")
+
+
+def _check_cut(src: str, out: str | None, steps: int) -> None:
+    """`results --steps`: src holds a run longer than steps, a multiple of its episode length,
+    and out is a new (or empty) folder."""
+    path = os.path.join(src, "experiment.json")
+    if not os.path.exists(path):
+        raise ConfigError("NAME", src, f"no saved metrics in {src} (run `make experiment` first)")
+    with open(path) as f:
+        experiment = json.load(f)
+    total, length = int(experiment.get("cut_steps", experiment["steps"])), int(experiment["episode_length"])
+    if not 0 < steps < total or steps % length:
+        raise ConfigError("--steps", steps, f"a multiple of the episode length ({length}) below the "
+                          f"run's {total} steps")
+    if not out or os.path.realpath(out) == os.path.realpath(src) or (os.path.isdir(out) and os.listdir(out)):
+        raise ConfigError("--out", out, "a new or empty folder for the cut (the full summary in NAME stays)")
 
 
 def _import_runtime(verbose: bool):
@@ -114,10 +134,16 @@ def main(argv=None) -> int:
             print(doc)
             return 0
         if args.command == "results":
-            out = args.out or (args.name if os.path.isdir(args.name) else os.path.join("results", args.name))
-            if not os.path.exists(os.path.join(out, "experiment.json")):
+            src = args.name if os.path.isdir(args.name) else os.path.join("results", args.name)
+            out = args.out or src
+            if args.steps is not None:
+                _check_cut(src, args.out, args.steps)
+                paths = _import_runtime(args.verbose).cut(src, args.out, args.steps)
+            elif not os.path.exists(os.path.join(out, "experiment.json")):
                 raise ConfigError("NAME", args.name, f"no saved metrics in {out} (run `make experiment` first)")
-            for path in _import_runtime(args.verbose).redraw(out):
+            else:
+                paths = _import_runtime(args.verbose).redraw(out)
+            for path in paths:
                 print(path)
             return 0
         s = load(args.name)  # every input is checked before jax and MuJoCo are imported

@@ -308,3 +308,42 @@ def test_without_loglik_and_bad_columns(tmp_path):
     pd.read_csv(d / "events.csv").drop(columns="target").to_csv(d / "events.csv", index=False)
     with pytest.raises(ValueError, match="target"):
         analysis.load_results(d)
+
+
+def test_results_steps_summarizes_every_run_at_one_horizon(written, tmp_path, capsys):
+    """`results NAME --steps 2400 --out DIR`: DIR holds the first 2400 steps of every run (episodes
+    ending by then, events and context blocks before: seed 0's switch at step 2400 is past it), and
+    its summary is that of the tables cut by hand; NAME's summary stays; a --steps off the episode
+    grid or not below the run's steps, and an --out that is NAME or not empty, are refused."""
+    from gmbcd_jax import cli
+    d, _ = written
+    before = (d / "summary.md").read_bytes()
+    out = tmp_path / "at2400"
+    assert cli.main(["results", str(d), "--steps", "2400", "--out", str(out)]) == 0
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    exp = json.loads((d / "experiment.json").read_text())
+    (ref / "experiment.json").write_text(json.dumps({**exp, "cut_steps": 2400}))
+    for f in d.glob("*.csv"):
+        df = pd.read_csv(f)
+        keep = df["step"] < 2400 if f.name == "events.csv" else df["t_end" if "t_end" in df else "batch_end"] <= 2400
+        df[keep].to_csv(ref / f.name, index=False)
+    events = pd.read_csv(d / "events.csv")
+    assert ((events["seed"] == 0) & (events["step"] == 2400)).any()  # the boundary case arose
+    got = json.loads((out / "summary.json").read_text())
+    assert got == json.loads(json.dumps(analysis.summarize(ref)))
+    assert pd.read_csv(out / "events.csv")["step"].max() < 2400
+    for s in SEEDS["game_mbcd"]:  # AUC: the returns of the 24 episodes ending by step 2400
+        assert got["per_seed"]["game_mbcd"][str(s)]["auc"] == pytest.approx(returns(s)[:24].sum())
+    md = (out / "summary.md").read_text()
+    assert "**Cut at 2400 steps** of 6000" in md and "Incomplete runs" not in md
+    assert (out / "returns.png").exists() and (d / "summary.md").read_bytes() == before
+    capsys.readouterr()
+    for args, field in ((["--steps", "2450", "--out", str(tmp_path / "a")], "--steps"),
+                        (["--steps", "6000", "--out", str(tmp_path / "b")], "--steps"),
+                        (["--steps", "2400", "--out", str(d)], "--out"),
+                        (["--steps", "2400", "--out", str(out)], "--out"),
+                        (["--steps", "2400"], "--out")):
+        assert cli.main(["results", str(d)] + args) == 2
+        assert capsys.readouterr().err.startswith(f"error: {field}=")
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

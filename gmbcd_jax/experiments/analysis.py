@@ -393,6 +393,7 @@ def summary_from(res: Results, k: int = K_PRE, n_post: int = N_POST, window: int
              for name, text in DEFINITIONS.items()}
     return _finite_or_none({
         "name": exp.get("name"), "preset": exp.get("preset"), "steps": exp.get("steps"),
+        **({"cut_steps": exp["cut_steps"]} if "cut_steps" in exp else {}),
         "episode_length": exp["episode_length"],
         "parameters": {"k_pre": k, "n_post": n_post, "n_final": N_FINAL,
                        "recover_share": RECOVER_SHARE, "window": window},
@@ -426,11 +427,16 @@ def markdown(summary: Mapping[str, Any]) -> str:
     lines = [f"# Summary: {summary['name']}", "",
              f"Preset `{summary['preset']}`, {summary['steps']} steps, episodes of "
              f"{summary['episode_length']} steps; mean ± std over seeds (see Definitions).", ""]
-    short = [f"{a} {s['steps_run']}" for a, s in algs.items() if s["steps_run"] < (summary["steps"] or 0)]
+    cut = summary.get("cut_steps")
+    if cut:
+        lines += [f"**Cut at {cut} steps** of {summary['steps']} (`results --steps`): every run's "
+                  "episodes ending by then and its events and context blocks before it; the figures "
+                  "below cover only those steps (a change after them: not reached).", ""]
+    short = [f"{a} {s['steps_run']}" for a, s in algs.items() if s["steps_run"] < (cut or summary["steps"] or 0)]
     if short:
         lines += [f"**Incomplete runs** (steps reached by every seed): {', '.join(short)} of "
-                  f"{summary['steps']}; the figures below cover only those steps (a change after them: "
-                  "not reached).", ""]
+                  f"{cut or summary['steps']}; the figures below cover only those steps (a change after "
+                  "them: not reached).", ""]
 
     lost = [f"{a} seed {seed} {r['events_not_stored']}" for a, runs in summary.get("per_seed", {}).items()
             for seed, r in runs.items() if r.get("events_not_stored", 0) > 0]

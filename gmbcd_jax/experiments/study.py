@@ -372,6 +372,29 @@ def _add_seeds(place: _Place) -> None:
     shutil.rmtree(place.run_dir)
 
 
+CUT_BY = {"episodes": ("t_end", 0), "contexts": ("t_end", 0), "events": ("step", 1), "loglik": ("batch_end", 0)}
+
+
+def cut(src: str, dst: str, steps: int) -> list:
+    """Writes into dst the first `steps` env steps of src's runs (each table cut there) with their
+    summaries and figures, src's merged as `redraw` merges them."""
+    from gmbcd_jax.experiments import analysis
+    with open(os.path.join(src, "experiment.json")) as f:
+        experiment = json.load(f)
+    merge_results(src, experiment["algorithms"])
+    os.makedirs(dst, exist_ok=True)
+    with open(os.path.join(dst, "experiment.json"), "w") as f:
+        json.dump({**experiment, "cut_steps": steps}, f, indent=1)
+    for name, (column, before) in CUT_BY.items():  # before: the step itself is past the cut
+        path = os.path.join(src, f"{name}.csv")
+        if os.path.exists(path):
+            header, rows = _read_table(path)
+            i = header.index(column)
+            _write_csv(os.path.join(dst, f"{name}.csv"), header,
+                       [r for r in rows if float(r[i]) + before <= steps])
+    return analysis.write_all(dst)
+
+
 def merge_results(out_dir: str, algorithms: Sequence[str]) -> None:
     """Concatenates every algorithm's tables into out_dir/{episodes,contexts,events,loglik}.csv."""
     for name in RESULT_FILES:
