@@ -314,7 +314,7 @@ def test_results_steps_summarizes_every_run_at_one_horizon(written, tmp_path, ca
     """`results NAME --steps 2400 --out DIR`: DIR holds the first 2400 steps of every run (episodes
     ending by then, events and context blocks before: seed 0's switch at step 2400 is past it), and
     its summary is that of the tables cut by hand; NAME's summary stays; a --steps off the episode
-    grid or not below the run's steps, and an --out that is NAME or not empty, are refused."""
+    grid or not below the run's (or the cut's) steps, and an --out that is NAME or not empty, are refused."""
     from gmbcd_jax import cli
     d, _ = written
     before = (d / "summary.md").read_bytes()
@@ -346,4 +346,7 @@ def test_results_steps_summarizes_every_run_at_one_horizon(written, tmp_path, ca
                         (["--steps", "2400"], "--out")):
         assert cli.main(["results", str(d)] + args) == 2
         assert capsys.readouterr().err.startswith(f"error: {field}=")
-    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    assert cli.main(["results", str(out), "--steps", "3000", "--out", str(tmp_path / "c")]) == 2  # past the cut
+    assert capsys.readouterr().err.startswith("error: --steps=3000 is invalid: a multiple of the episode "
+                                              "length (100) below the run's 2400 steps")
+    assert not any((tmp_path / x).exists() for x in "abc")
