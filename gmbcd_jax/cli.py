@@ -87,12 +87,9 @@ def _enable_compilation_cache() -> None:
 
 
 def _check_cut(src: str, out: str | None, steps: int) -> None:
-    """`results --steps`: src holds a run longer than steps, a multiple of its episode length,
-    and out is a new (or empty) folder."""
-    path = os.path.join(src, "experiment.json")
-    if not os.path.exists(path):
-        raise ConfigError("NAME", src, f"no saved metrics in {src} (run `make experiment` first)")
-    with open(path) as f:
+    """`results --steps`: src's run is longer than steps, a multiple of its episode length, and
+    out is a new (or empty) folder."""
+    with open(os.path.join(src, "experiment.json")) as f:
         experiment = json.load(f)
     total, length = int(experiment.get("cut_steps", experiment["steps"])), int(experiment["episode_length"])
     if not 0 < steps < total or steps % length:
@@ -135,14 +132,14 @@ def main(argv=None) -> int:
             return 0
         if args.command == "results":
             src = args.name if os.path.isdir(args.name) else os.path.join("results", args.name)
-            out = args.out or src
+            read = src if args.steps is not None else (args.out or src)  # --steps writes the cut to --out
+            if not os.path.exists(os.path.join(read, "experiment.json")):
+                raise ConfigError("NAME", args.name, f"no saved metrics in {read} (run `make experiment` first)")
             if args.steps is not None:
                 _check_cut(src, args.out, args.steps)
                 paths = _import_runtime(args.verbose).cut(src, args.out, args.steps)
-            elif not os.path.exists(os.path.join(out, "experiment.json")):
-                raise ConfigError("NAME", args.name, f"no saved metrics in {out} (run `make experiment` first)")
             else:
-                paths = _import_runtime(args.verbose).redraw(out)
+                paths = _import_runtime(args.verbose).redraw(read)
             for path in paths:
                 print(path)
             return 0

@@ -245,15 +245,22 @@ def test_revisits_follow_a_recycled_slot_and_unreached_changes_are_not_judged():
         assert math.isnan(cut[key][3]), key
 
 
-def test_an_incomplete_run_reads_not_reached_at_the_changes_it_did_not_reach(written, tmp_path):
-    d, _ = written
-    cut = tmp_path / "cut"
+def _cut_by_hand(d, cut, steps, last_event, **experiment):
+    """A copy of results folder d with rows up to steps (events up to last_event) and experiment.json
+    updated by `experiment`."""
     cut.mkdir()
-    (cut / "experiment.json").write_bytes((d / "experiment.json").read_bytes())
+    (cut / "experiment.json").write_text(json.dumps({**json.loads((d / "experiment.json").read_text()),
+                                                     **experiment}))
     for f in d.glob("*.csv"):
         df = pd.read_csv(f)
         column = "step" if f.name == "events.csv" else ("t_end" if "t_end" in df.columns else "batch_end")
-        df[df[column] <= 3000].to_csv(cut / f.name, index=False)  # changes at 2000 (reached), 3500, 4500
+        df[df[column] <= (last_event if column == "step" else steps)].to_csv(cut / f.name, index=False)
+    return cut
+
+
+def test_an_incomplete_run_reads_not_reached_at_the_changes_it_did_not_reach(written, tmp_path):
+    d, _ = written
+    cut = _cut_by_hand(d, tmp_path / "cut", 3000, last_event=3000)  # changes at 2000 (reached), 3500, 4500
     s = analysis.summarize(cut)
     g = s["algorithms"]["game_mbcd"]
     assert g["steps_run"] == 3000 and g["drop"][0]["mean"] is not None
@@ -320,14 +327,7 @@ def test_results_steps_summarizes_every_run_at_one_horizon(written, tmp_path, ca
     before = (d / "summary.md").read_bytes()
     out = tmp_path / "at2400"
     assert cli.main(["results", str(d), "--steps", "2400", "--out", str(out)]) == 0
-    ref = tmp_path / "ref"
-    ref.mkdir()
-    exp = json.loads((d / "experiment.json").read_text())
-    (ref / "experiment.json").write_text(json.dumps({**exp, "cut_steps": 2400}))
-    for f in d.glob("*.csv"):
-        df = pd.read_csv(f)
-        keep = df["step"] < 2400 if f.name == "events.csv" else df["t_end" if "t_end" in df else "batch_end"] <= 2400
-        df[keep].to_csv(ref / f.name, index=False)
+    ref = _cut_by_hand(d, tmp_path / "ref", 2400, last_event=2399, cut_steps=2400)
     events = pd.read_csv(d / "events.csv")
     assert ((events["seed"] == 0) & (events["step"] == 2400)).any()  # the boundary case arose
     got = json.loads((out / "summary.json").read_text())
