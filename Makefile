@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml constraints.txt
 install: $(STAMP)
 
 # The end-to-end trainer tests (the largest programs) and the sharding test run in a second process
-# beside the rest, one per core (about 17-18 minutes each on a 2-core CPU); its log follows the
+# beside the rest, one per core (17-20 minutes each on a 2-core CPU); its log follows the
 # first's, and either failing fails the target.
 SECOND := tests/test_trainer.py tests/test_sharding.py
 test: $(STAMP)
