@@ -1,5 +1,5 @@
-"""Command line: `python -m gmbcd_jax experiment NAME|study.yaml [...]`, `results`, `list`, `jobs`,
-`claims`."""
+"""Command line: `python -m gmbcd_jax experiment NAME|study.yaml [...]`, `results`, `compare`,
+`list`, `jobs`, `claims`."""
 from __future__ import annotations
 
 import argparse
@@ -65,6 +65,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--steps", type=int, help="summarize only every run's first N env steps (a multiple "
                    "of the episode length), into --out, a new folder: runs compared at one horizon")
     r.add_argument("--verbose", action="store_true", help="show third-party warnings and messages")
+    c = sub.add_parser("compare", help="two results' runs side by side: per-seed measures, their "
+                       "difference and Welch's t")
+    c.add_argument("a", metavar="A", help="DIR or DIR:ALGO, a results folder (ALGO: its algorithm, "
+                   "needed where it holds several)")
+    c.add_argument("b", metavar="B", help="DIR or DIR:ALGO, runs of A's steps and contexts")
     sub.add_parser("list", help="list the built-in studies (and suites) with what each runs")
     j = sub.add_parser("jobs", help="the thesis suite's GPU jobs (experiments/jobs.tsv): done/total "
                        "and the next undone jobs' commands")
@@ -122,6 +127,10 @@ def main(argv=None) -> int:
         if args.command == "jobs":
             from gmbcd_jax import jobs
             return jobs.main(args.next, args.print_commands, args.write)
+        if args.command == "compare":
+            from gmbcd_jax.experiments import claims
+            print(claims.compare(args.a, args.b))
+            return 0
         if args.command == "claims":
             from gmbcd_jax import jobs
             from gmbcd_jax.experiments import claims

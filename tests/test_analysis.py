@@ -350,3 +350,36 @@ def test_results_steps_summarizes_every_run_at_one_horizon(written, tmp_path, ca
     assert capsys.readouterr().err.startswith("error: --steps=3000 is invalid: a multiple of the episode "
                                               "length (100) below the run's 2400 steps")
     assert not any((tmp_path / x).exists() for x in "abc")
+
+
+def test_compare_puts_two_algorithms_runs_side_by_side_with_welchs_t(written, tmp_path, capsys):
+    """`compare DIR:game_mbcd DIR:pal`: per measure each side's mean ± population std over seeds, the
+    difference and Welch's t with its two-sided p, as numpy's float64 formula (Welch-Satterthwaite
+    degrees of freedom) gives them on the synthetic returns; pal's detection measures '—' (no
+    detector). Refused, naming the argument: runs of another length, a folder without a summary, an
+    ALGO not in the folder, and no ALGO where the folder holds two."""
+    from scipy import stats
+    from gmbcd_jax import cli
+    d, _ = written
+    assert cli.main(["compare", f"{d}:game_mbcd", f"{d}:pal"]) == 0
+    rows = {r[0]: r[1:] for r in (
+        [c.strip() for c in line.strip("|").split("|")]
+        for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and "measure" not in line)}
+    for measure, f in (("auc", np.sum), ("final_return", lambda r: r[-5:].mean())):
+        a = np.array([f(returns(s)) for s in SEEDS["game_mbcd"]], np.float64)
+        b = np.array([f(returns(s, -20.0)) for s in SEEDS["pal"]], np.float64)
+        va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
+        t = (a.mean() - b.mean()) / np.sqrt(va + vb)
+        df = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
+        assert rows[measure] == [f"{a.mean():.1f} ± {a.std():.1f}", f"{b.mean():.1f} ± {b.std():.1f}",
+                                 f"{a.mean() - b.mean():.1f}", f"{t:.2f}", f"{2 * stats.t.sf(abs(t), df):.2g}"]
+    assert rows["false_alarms"] == ["3.0 ± 0.0", "—", "—", "—", "—"]  # 3 a seed: events()'s comments
+    short = tmp_path / "short"
+    short.mkdir()
+    summary = json.loads((d / "summary.json").read_text())
+    summary["algorithms"]["pal"]["steps_run"] = 5000
+    (short / "summary.json").write_text(json.dumps(summary))
+    for args, field in (([f"{d}:game_mbcd", f"{short}:pal"], "B"), ([str(tmp_path / "none"), f"{d}:pal"], "A"),
+                        ([f"{d}:sac", f"{d}:pal"], "A"), ([str(d), f"{d}:pal"], "A")):
+        assert cli.main(["compare"] + args) == 2
+        assert capsys.readouterr().err.startswith(f"error: {field}=")

@@ -1,18 +1,21 @@
 """The thesis's claims tested on the results that have landed (docs/results/<study>/summary.json):
 each claim is a few tests of one per-seed measure between two algorithms (or of one algorithm's
 measure against 0), each with a verdict by `RULE`; `write` puts the table into docs/RESULTS.md
-between the CLAIMS markers. No jax import."""
+between the CLAIMS markers; `compare` tables two results' runs by the same kind of per-seed test.
+No jax import."""
 from __future__ import annotations
 
 import json
 import math
 import pathlib
+import warnings
 from typing import NamedTuple
 
 import numpy as np
 from scipy import stats
 
-from gmbcd_jax.experiments.analysis import format_stat, stat
+from gmbcd_jax.experiments.analysis import format_stat, has_detector, stat
+from gmbcd_jax.validation import ALGORITHMS, ConfigError
 
 ALPHA = 0.05
 MIN_SEEDS = 3
@@ -35,6 +38,12 @@ MEASURES = {
     "loglik_slope": "least-squares slope per 1000 steps of the live rollout model's mean "
                     "log-likelihood over the batches of 30K-38K (> 0: fits recent batches best)",
 }
+
+# `compare`'s per-seed measures of a summary.json, each with its table's digits; the detector's
+# ("—" for an algorithm without one).
+COMPARED = {"auc": 1, "final_return": 1, "eval_final": 1, "handled_right_share": 2,
+            "false_alarms": 1, "switches_after_detection": 1, "contexts_created": 1}
+DETECTION = ("handled_right_share", "false_alarms", "switches_after_detection", "contexts_created")
 
 
 class Test(NamedTuple):
@@ -77,7 +86,7 @@ def per_seed(summary: dict, algo: str, measure: str) -> list[float]:
     change = summary["changes"][0] if summary.get("changes") else None
     out = []
     for run in runs.values():
-        if measure in ("auc", "final_return", "loglik_slope"):
+        if measure in COMPARED or measure == "loglik_slope":
             v = run.get(measure)
         elif measure == "context_return":
             v = run["mean_return_per_context"][change["post_context"]]
@@ -172,3 +181,61 @@ def write(doc: pathlib.Path, root: pathlib.Path, preset: str) -> None:
         raise ValueError(f"{doc} has no {START} ... {END} markers")
     head, rest = text.split(START, 1)
     doc.write_text(head + START + "\n" + table(root, preset) + END + rest.split(END, 1)[1])
+
+
+def run_of(spec: str, field: str) -> tuple[str, dict, str]:
+    """(folder, its summary, the algorithm) of `DIR` or `DIR:ALGO` (ALGO may be left out where DIR
+    holds one algorithm)."""
+    folder, _, algo = spec.rpartition(":")
+    if algo not in ALGORITHMS:
+        folder, algo = spec, None
+    path = pathlib.Path(folder) / "summary.json"
+    if not path.is_file():
+        raise ConfigError(field, spec, "DIR or DIR:ALGO, DIR a results folder with summary.json "
+                          "(`python -m gmbcd_jax results DIR` writes it)")
+    summary = json.loads(path.read_text())
+    algos = list(summary.get("per_seed", {}))
+    if algo is None and len(algos) == 1:
+        algo = algos[0]
+    if algo not in algos:
+        raise ConfigError(field, spec, f"DIR:ALGO with ALGO one of {algos}, the algorithms in {folder}")
+    return folder, summary, algo
+
+
+def _schedule(summary: dict, algo: str) -> tuple:
+    """The steps algo's runs all reached (a cut's or an incomplete run's fewer), episode length, contexts."""
+    return summary["algorithms"][algo]["steps_run"], summary["episode_length"], summary["contexts"]
+
+
+def _welch(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """Welch's t of mean(a) - mean(b) and its two-sided p (nan where undefined)."""
+    if a.size < 2 or b.size < 2:
+        return math.nan, math.nan
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        r = stats.ttest_ind(a, b, equal_var=False)
+    return (float(r.statistic), float(r.pvalue)) if np.isfinite(r.statistic) else (math.nan, math.nan)
+
+
+def compare(a_spec: str, b_spec: str) -> str:
+    """Markdown: two results' runs of one schedule side by side, per seed measure (mean ± population
+    std over seeds), the difference of the means, Welch's t and its two-sided p."""
+    (da, sa, aa), (db, sb, ab) = run_of(a_spec, "A"), run_of(b_spec, "B")
+    if _schedule(sa, aa) != _schedule(sb, ab):
+        raise ConfigError("B", b_spec, f"runs of A's schedule: {_schedule(sa, aa)[0]} steps of "
+                          f"{sa['episode_length']}-step episodes in A's contexts (`results DIR --steps N "
+                          "--out NEW` cuts a longer run)")
+    n = [len(sa["per_seed"][aa]), len(sb["per_seed"][ab])]
+    rows = []
+    for measure, digits in COMPARED.items():
+        x, y = (np.asarray(per_seed(s, al, measure) if has_detector(al) or measure not in DETECTION
+                           else [], float) for s, al in ((sa, aa), (sb, ab)))
+        x, y = x[np.isfinite(x)], y[np.isfinite(y)]
+        t, p = _welch(x, y)
+        diff = f"{x.mean() - y.mean():.{digits}f}" if x.size and y.size else "—"
+        rows.append(f"| {measure} | {format_stat(stat(x), n[0], digits)} | {format_stat(stat(y), n[1], digits)}"
+                    f" | {diff} | {'—' if math.isnan(t) else f'{t:.2f}'} | {'—' if math.isnan(p) else f'{p:.2g}'} |")
+    return "\n".join([f"A: {da} ({aa}, {n[0]} seeds); B: {db} ({ab}, {n[1]} seeds); {_schedule(sa, aa)[0]} "
+                      "steps. Mean ± population std over seeds; Welch's t on the per-seed values.", "",
+                      "| measure | A | B | A - B | Welch t | p (two-sided) |", "|---|---|---|---|---|---|"]
+                     + rows)
