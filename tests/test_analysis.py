@@ -356,15 +356,19 @@ def test_compare_puts_two_algorithms_runs_side_by_side_with_welchs_t(written, tm
     """`compare DIR:game_mbcd DIR:pal`: per measure each side's mean ± population std over seeds, the
     difference and Welch's t with its two-sided p, as numpy's float64 formula (Welch-Satterthwaite
     degrees of freedom) gives them on the synthetic returns; pal's detection measures '—' (no
-    detector). Refused, naming the argument: runs of another length, a folder without a summary, an
+    detector); the counts of changes handled right, false alarms and switches after detection. Refused, naming the argument: runs of another length, a folder without a summary, an
     ALGO not in the folder, and no ALGO where the folder holds two."""
     from scipy import stats
     from gmbcd_jax import cli
     d, _ = written
     assert cli.main(["compare", f"{d}:game_mbcd", f"{d}:pal"]) == 0
-    rows = {r[0]: r[1:] for r in (
-        [c.strip() for c in line.strip("|").split("|")]
-        for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and "measure" not in line)}
+    out = capsys.readouterr().out.splitlines()
+    rows = {r[0]: r[1:] for r in ([c.strip() for c in line.strip("|").split("|")]
+                                  for line in out if line.startswith("| ") and "measure" not in line)}
+    # events()'s comments: the abrupt change found 150-180 steps after it by a new context on every
+    # seed (the drift's changes are not scored), 3 false alarms and 1 switch after detection a seed
+    assert out[-2:] == ["A: right ≤ 200 steps per change: 4, -, - of 4 (4 of 4); runs with a false alarm: "
+                        "4 (12); runs with switches after detection: 4 (4).", "B: no detector."]
     for measure, f in (("auc", np.sum), ("final_return", lambda r: r[-5:].mean())):
         a = np.array([f(returns(s)) for s in SEEDS["game_mbcd"]], np.float64)
         b = np.array([f(returns(s, -20.0)) for s in SEEDS["pal"]], np.float64)
@@ -373,7 +377,7 @@ def test_compare_puts_two_algorithms_runs_side_by_side_with_welchs_t(written, tm
         df = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
         assert rows[measure] == [f"{a.mean():.1f} ± {a.std():.1f}", f"{b.mean():.1f} ± {b.std():.1f}",
                                  f"{a.mean() - b.mean():.1f}", f"{t:.2f}", f"{2 * stats.t.sf(abs(t), df):.2g}"]
-    assert rows["false_alarms"] == ["3.0 ± 0.0", "—", "—", "—", "—"]  # 3 a seed: events()'s comments
+    assert rows["false_alarms"] == ["3.0 ± 0.0", "—", "—", "—", "—"]
     short = tmp_path / "short"
     short.mkdir()
     summary = json.loads((d / "summary.json").read_text())

@@ -217,6 +217,22 @@ def _welch(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     return (float(r.statistic), float(r.pvalue)) if np.isfinite(r.statistic) else (math.nan, math.nan)
 
 
+def _counts(summary: dict, algo: str) -> str:
+    """Counts over algo's runs: changes handled right per change, runs with false alarms and with
+    switches after detection (and those events)."""
+    runs = list(summary["per_seed"][algo].values())
+    if not has_detector(algo):
+        return "no detector"
+    right = np.array([[math.nan if v is None else v for v in r.get("handled_right", [])] for r in runs], float)
+    per = ", ".join(str(int(np.nansum(c))) if np.isfinite(c).any() else "-" for c in right.T)
+    text = [f"right ≤ 200 steps per change: {per} of {len(runs)} ({int(np.nansum(right))} of "
+            f"{int(np.isfinite(right).sum())})" if per else "no change"]
+    for key, what in (("false_alarms", "a false alarm"), ("switches_after_detection", "switches after detection")):
+        n = [r[key] for r in runs if r.get(key) is not None]
+        text.append(f"runs with {what}: {sum(x > 0 for x in n)} ({sum(n)})" if n else f"{key}: not in this summary (`results DIR` redraws it)")
+    return "; ".join(text)
+
+
 def compare(a_spec: str, b_spec: str) -> str:
     """Markdown: two results' runs of one schedule side by side, per seed measure (mean ± population
     std over seeds), the difference of the means, Welch's t and its two-sided p."""
@@ -238,4 +254,4 @@ def compare(a_spec: str, b_spec: str) -> str:
     return "\n".join([f"A: {da} ({aa}, {n[0]} seeds); B: {db} ({ab}, {n[1]} seeds); {_schedule(sa, aa)[0]} "
                       "steps. Mean ± population std over seeds; Welch's t on the per-seed values.", "",
                       "| measure | A | B | A - B | Welch t | p (two-sided) |", "|---|---|---|---|---|---|"]
-                     + rows)
+                     + rows + ["", f"A: {_counts(sa, aa)}.", f"B: {_counts(sb, ab)}."])
