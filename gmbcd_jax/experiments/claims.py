@@ -14,7 +14,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy import stats
 
-from gmbcd_jax.experiments.analysis import format_stat, has_detector, stat
+from gmbcd_jax.experiments.analysis import PROMPT_STEPS, format_stat, has_detector, stat
 from gmbcd_jax.validation import ALGORITHMS, ConfigError
 
 ALPHA = 0.05
@@ -225,7 +225,7 @@ def _counts(summary: dict, algo: str) -> str:
         return "no detector"
     right = np.array([[math.nan if v is None else v for v in r.get("handled_right", [])] for r in runs], float)
     per = ", ".join(str(int(np.nansum(c))) if np.isfinite(c).any() else "-" for c in right.T)
-    text = [f"right ≤ 200 steps per change: {per} of {len(runs)} ({int(np.nansum(right))} of "
+    text = [f"right ≤ {PROMPT_STEPS} steps per change: {per} of {len(runs)} ({int(np.nansum(right))} of "
             f"{int(np.isfinite(right).sum())})" if per else "no change"]
     for key, what in (("false_alarms", "a false alarm"), ("switches_after_detection", "switches after detection")):
         n = [r[key] for r in runs if r.get(key) is not None]
