@@ -234,8 +234,9 @@ def _counts(summary: dict, algo: str) -> str:
 
 
 def compare(a_spec: str, b_spec: str) -> str:
-    """Markdown: two results' runs of one schedule side by side, per seed measure (mean ± population
-    std over seeds), the difference of the means, Welch's t and its two-sided p."""
+    """Markdown: two results' runs of one schedule side by side, per per-seed measure (mean ±
+    population std over seeds), the difference of the means, Welch's t and its two-sided p; then
+    each side's detection counts."""
     (da, sa, aa), (db, sb, ab) = run_of(a_spec, "A"), run_of(b_spec, "B")
     if _schedule(sa, aa) != _schedule(sb, ab):
         raise ConfigError("B", b_spec, f"runs of A's schedule: {_schedule(sa, aa)[0]} steps of "
