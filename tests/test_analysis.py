@@ -356,8 +356,9 @@ def test_compare_puts_two_algorithms_runs_side_by_side_with_welchs_t(written, tm
     """`compare DIR:game_mbcd DIR:pal`: per measure each side's mean ± population std over seeds, the
     difference and Welch's t with its two-sided p, as numpy's float64 formula (Welch-Satterthwaite
     degrees of freedom) gives them on the synthetic returns; pal's detection measures '—' (no
-    detector); the counts of changes handled right, false alarms and switches after detection. Refused, naming the argument: runs of another length, a folder without a summary, an
-    ALGO not in the folder, and no ALGO where the folder holds two."""
+    detector); the counts of changes handled right, false alarms and switches after detection.
+    Refused, naming the argument: runs of another length, a folder without a summary, an ALGO not in
+    the folder, and no ALGO where the folder holds two."""
     from scipy import stats
     from gmbcd_jax import cli
     d, _ = written

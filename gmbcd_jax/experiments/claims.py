@@ -220,9 +220,9 @@ def _welch(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 def _counts(summary: dict, algo: str) -> str:
     """Counts over algo's runs: changes handled right per change, runs with false alarms and with
     switches after detection (and those events)."""
-    runs = list(summary["per_seed"][algo].values())
     if not has_detector(algo):
         return "no detector"
+    runs = list(summary["per_seed"][algo].values())
     right = np.array([[math.nan if v is None else v for v in r.get("handled_right", [])] for r in runs], float)
     per = ", ".join(str(int(np.nansum(c))) if np.isfinite(c).any() else "-" for c in right.T)
     text = [f"right ≤ {PROMPT_STEPS} steps per change: {per} of {len(runs)} ({int(np.nansum(right))} of "
@@ -238,8 +238,9 @@ def compare(a_spec: str, b_spec: str) -> str:
     population std over seeds), the difference of the means, Welch's t and its two-sided p; then
     each side's detection counts."""
     (da, sa, aa), (db, sb, ab) = run_of(a_spec, "A"), run_of(b_spec, "B")
-    if _schedule(sa, aa) != _schedule(sb, ab):
-        raise ConfigError("B", b_spec, f"runs of A's schedule: {_schedule(sa, aa)[0]} steps of "
+    schedule = _schedule(sa, aa)
+    if schedule != _schedule(sb, ab):
+        raise ConfigError("B", b_spec, f"runs of A's schedule: {schedule[0]} steps of "
                           f"{sa['episode_length']}-step episodes in A's contexts (`results DIR --steps N "
                           "--out NEW` cuts a longer run)")
     n = [len(sa["per_seed"][aa]), len(sb["per_seed"][ab])]
@@ -252,7 +253,7 @@ def compare(a_spec: str, b_spec: str) -> str:
         diff = f"{x.mean() - y.mean():.{digits}f}" if x.size and y.size else "—"
         rows.append(f"| {measure} | {format_stat(stat(x), n[0], digits)} | {format_stat(stat(y), n[1], digits)}"
                     f" | {diff} | {'—' if math.isnan(t) else f'{t:.2f}'} | {'—' if math.isnan(p) else f'{p:.2g}'} |")
-    return "\n".join([f"A: {da} ({aa}, {n[0]} seeds); B: {db} ({ab}, {n[1]} seeds); {_schedule(sa, aa)[0]} "
+    return "\n".join([f"A: {da} ({aa}, {n[0]} seeds); B: {db} ({ab}, {n[1]} seeds); {schedule[0]} "
                       "steps. Mean ± population std over seeds; Welch's t on the per-seed values.", "",
                       "| measure | A | B | A - B | Welch t | p (two-sided) |", "|---|---|---|---|---|---|"]
                      + rows + ["", f"A: {_counts(sa, aa)}.", f"B: {_counts(sb, ab)}."])
