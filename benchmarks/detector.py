@@ -332,8 +332,8 @@ GRID = {"new_shift": ("joint", "per_block"), "calibration": CALIBRATIONS, "new_c
 
 
 # cusum fields a replay may vary: the traced ones (CusumParams)
-VARIABLE = ("new_shift", "calibration", "new_cost", "recall_cost", "llr_clip", "shared_block", "h", "delta",
-            "min_steps", "disagreement_gate", "density_floor")
+VARIABLE = ("new_shift", "calibration", "new_cost", "recall_cost", "llr_clip", "clip_scope", "shared_block",
+            "h", "delta", "min_steps", "disagreement_gate", "density_floor")
 
 
 def grid_with(vary) -> dict:

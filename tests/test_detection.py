@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from gmbcd_jax.buffers import Transition, buffer_add_batch
-from gmbcd_jax.detection import (CusumConfig, block_gaps, context_log_likelihoods, cusum_update,
+from gmbcd_jax.detection import (CusumConfig, block_gaps, context_log_likelihoods, cusum_statistics,
+                                 cusum_update,
                                  detect_step, evidence, hypothesis_log_likelihoods, library_init,
                                  live_slot, new_hypothesis_blocks, record_transition,
                                  set_live_fields, set_live_slot, slot_init, switch_context)
@@ -144,7 +145,7 @@ def test_config_validation():
                          ("disagreement_gate", 0.0), ("density_floor", -1e-8), ("n_drop", -1),
                          ("full_library", "lru"), ("k_max", 1), ("new_shift", "reward"),
                          ("calibration", "on"), ("new_cost", -1.0), ("recall_cost", -2.0), ("llr_clip", -0.5),
-                         ("shared_block", -0.1), ("new_tau", 0.5), ("oracle", 1)]:
+                         ("clip_scope", "new"), ("shared_block", -0.1), ("new_tau", 0.5), ("oracle", 1)]:
         with pytest.raises(ConfigError) as err:
             CusumConfig(**{field: value}).validate("cusum.")
         assert err.value.field == f"cusum.{field}"
@@ -265,6 +266,18 @@ def test_cusum_update_by_hand():
                              params.replace(llr_clip=jnp.float32(1.5)))
     np.testing.assert_allclose(W8, [0.0, 1.5, 0.0, 2.0])  # 1 + (5 - 4.5), 0.5 + (6 - 4.5)
     assert not sw
+    # clip_scope "recalls": the shift is the best known ratio's excess alone and "new" has no upper
+    # bound; slot 1's 5 and "new"'s 7 both move down by 5 - 1.5, where "all" moves them by 7 - 1.5
+    recalls = params.replace(llr_clip=jnp.float32(1.5), clip_recalls=jnp.bool_(True))
+    lk9, ln9 = jnp.array([-1.0, 4.0, 9.0]), jnp.float32(6.0)
+    W9, sw, tgt = cusum_update(W0, lk9, ln9, active, 0, True, recalls)
+    assert sw and tgt == 3  # "new": 0.5 + (7 - 3.5) > 3 (slot 1: 1 + 1.5)
+    W9a, sw, _ = cusum_update(W0, lk9, ln9, active, 0, True, params.replace(llr_clip=jnp.float32(1.5)))
+    np.testing.assert_allclose(W9a, [0.0, 0.5, 0.0, 2.0])  # 1 + (5 - 5.5), 0.5 + (7 - 5.5)
+    assert not sw
+    # no known context leads: no shift; slot 1's -2 is clipped to -1.5, "new" keeps its 5
+    W10 = cusum_statistics(W0, jnp.array([-1.0, -3.0, 9.0]), jnp.float32(4.0), active, 0, True, recalls)
+    np.testing.assert_allclose(W10, [0.0, 0.0, 0.0, 5.5])
 
 
 def _alarms(new, ys, means, hs, params):

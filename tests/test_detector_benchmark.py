@@ -225,8 +225,10 @@ def test_change_kinds_name_each_change_by_its_context_values_not_its_truth_id():
 
 
 def test_vary_and_ranks_parse_and_name_the_field_of_bad_input():
-    grid = detector.grid_with(["disagreement_gate=1,1.5", "new_cost=5", "calibration=off,full", "min_steps=900"])
+    grid = detector.grid_with(["disagreement_gate=1,1.5", "new_cost=5", "calibration=off,full", "min_steps=900",
+                               "clip_scope=all,recalls"])
     assert grid["disagreement_gate"] == (1.0, 1.5) and grid["new_cost"] == (5.0,) and grid["min_steps"] == (900,)
+    assert grid["clip_scope"] == ("all", "recalls") and "clip_scope" not in detector.GRID
     assert grid["calibration"] == ("off", "full") and grid["shared_block"] == detector.GRID["shared_block"]
     for bad, field in (("k_max=3,4", "--vary"), ("gate=1", "--vary"), ("delta", "--vary"),
                        ("delta=1,two", "--vary delta"), ("min_steps=0.5", "--vary min_steps")):

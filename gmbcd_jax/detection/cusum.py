@@ -10,9 +10,9 @@ reward), which is also what the detector benchmark records and replays (benchmar
 
 Split between static and traced settings: `CusumConfig` (frozen, validated) holds everything;
 `CusumConfig.params()` turns it into `CusumParams`, whose values (h, delta, gates, floor, n_drop,
-new_shift, calibration, new_cost, recall_cost, llr_clip, shared_block, new_tau) are traced leaves, so
-sweeping them (or vmapping over them) reuses one compilation, while new_mode, full_library,
-oracle and the library shape (k_max, dataset_capacity) are static.
+new_shift, calibration, new_cost, recall_cost, llr_clip, clip_scope, shared_block, new_tau) are traced
+leaves, so sweeping them (or vmapping over them) reuses one compilation, while new_mode,
+full_library, oracle and the library shape (k_max, dataset_capacity) are static.
 """
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ from gmbcd_jax.validation import ConfigError, check_choice, check_number
 NEW_MODES = ("std", "var", "mean")
 NEW_SHIFTS = ("joint", "per_block")
 CALIBRATIONS = ("off", "inflate", "full")
+CLIP_SCOPES = ("all", "recalls")
 FULL_LIBRARY_MODES = ("stay", "recycle_lru")
 
 
@@ -46,6 +47,7 @@ class CusumParams:
     new_cost: jax.Array           # nats charged to the "new" hypothesis every step
     recall_cost: jax.Array        # nats charged to every known hypothesis every step
     llr_clip: jax.Array           # each step's best log-ratio at most llr_clip, order kept; 0 = none
+    clip_recalls: jax.Array       # bool: clip_scope == "recalls" ("new" bounded from below only)
     shared_block: jax.Array       # blocks a known slot predicts like the live one: scored by the live one
     new_tau: jax.Array            # time constant of the residuals' running mean (new_mode "mean")
     new_mode: str = struct.field(pytree_node=False, default="std")
@@ -87,6 +89,11 @@ class CusumConfig:
       [-llr_clip, llr_clip]. No fewer than h / llr_clip steps can cross h, and the clip keeps the
       hypotheses' order (a plain clip makes every saturated one equal, and the target of a switch
       a matter of float rounding).
+    clip_scope: what llr_clip bounds. "all": every hypothesis, as above. "recalls": the shift is
+      the excess of the best known context's ratio alone, and "new" is clipped from below only, so
+      no recall crosses h in fewer than h / llr_clip steps while "new" keeps the few large steps
+      by which the joint "new" finds a change of the reward alone; the order is kept as under
+      "all" (a known context that leads "new" still leads it after the shift).
     shared_block: a known context's hypothesis takes the live model's likelihood on every output
       block (dynamics s' - s, reward r) that the two predict alike: where the mean over the block's
       outputs of (mu_k - mu_z)^2 / (var_k + var_z) is below shared_block (0: never). Contexts that
@@ -113,6 +120,7 @@ class CusumConfig:
     new_cost: float = 0.0
     recall_cost: float = 0.0
     llr_clip: float = 0.0
+    clip_scope: str = "all"
     shared_block: float = 0.0
     new_tau: float = 50.0
     min_steps: int = 5000
@@ -133,6 +141,7 @@ class CusumConfig:
         check_number(f"{where}new_cost", self.new_cost, lo=0)
         check_number(f"{where}recall_cost", self.recall_cost, lo=0)
         check_number(f"{where}llr_clip", self.llr_clip, lo=0)
+        check_choice(f"{where}clip_scope", self.clip_scope, CLIP_SCOPES)
         check_number(f"{where}shared_block", self.shared_block, lo=0)
         check_number(f"{where}new_tau", self.new_tau, lo=1)
         check_number(f"{where}min_steps", self.min_steps, lo=0, integer=True)
@@ -156,6 +165,7 @@ class CusumConfig:
                            new_cost=jnp.float32(self.new_cost),
                            recall_cost=jnp.float32(self.recall_cost),
                            llr_clip=jnp.float32(self.llr_clip),
+                           clip_recalls=jnp.bool_(self.clip_scope == "recalls"),
                            shared_block=jnp.float32(self.shared_block),
                            new_tau=jnp.float32(self.new_tau),
                            new_mode=self.new_mode, full_library=self.full_library)
@@ -293,7 +303,7 @@ def cusum_statistics(W, loglik_known, loglik_new, active, z, gate_open,
 
     The "new" hypothesis pays params.new_cost and every known one params.recall_cost; then, with
     llr_clip > 0, every ratio moves down by the excess of the largest over llr_clip and is clipped
-    to [-llr_clip, llr_clip].
+    to [-llr_clip, llr_clip] (clip_recalls: the largest known one's excess, "new" not bounded above).
     Inactive slots and the live slot z stay at 0. Non-finite ratios count as no evidence (NaN) or as
     the largest finite float (+-inf).
     """
@@ -302,8 +312,10 @@ def cusum_statistics(W, loglik_known, loglik_new, active, z, gate_open,
     ratio = ratio - jnp.where(jnp.arange(k_max + 1) == k_max, params.new_cost, params.recall_cost)
     counts = jnp.append(active, True) & (jnp.arange(k_max + 1) != z)
     clip = params.llr_clip
-    excess = jnp.maximum(0.0, jnp.max(jnp.where(counts, ratio, -jnp.inf)) - clip)
-    ratio = jnp.where(clip > 0, jnp.clip(ratio - excess, -clip, clip), ratio)
+    free_new = params.clip_recalls & (jnp.arange(k_max + 1) == k_max)  # "new", when only recalls are bounded
+    excess = jnp.maximum(0.0, jnp.max(jnp.where(counts & ~free_new, ratio, -jnp.inf)) - clip)
+    upper = jnp.where(free_new, jnp.inf, clip)
+    ratio = jnp.where(clip > 0, jnp.clip(ratio - excess, -clip, upper), ratio)
     updated = jnp.where(counts, jnp.maximum(0.0, W + ratio), 0.0)
     return jnp.where(gate_open, updated, W)
 
