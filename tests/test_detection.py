@@ -8,9 +8,8 @@ import pytest
 
 from gmbcd_jax.buffers import Transition, buffer_add_batch
 from gmbcd_jax.detection import (CusumConfig, block_gaps, context_log_likelihoods, cusum_statistics,
-                                 cusum_update,
-                                 detect_step, evidence, hypothesis_log_likelihoods, library_init,
-                                 live_slot, new_hypothesis_blocks, record_transition,
+                                 cusum_update, detect_step, evidence, hypothesis_log_likelihoods,
+                                 library_init, live_slot, new_hypothesis_blocks, record_transition,
                                  set_live_fields, set_live_slot, slot_init, switch_context)
 from gmbcd_jax.models.ensemble import (EnsembleConfig, EnsembleState, Normalizer, ensemble_init,
                                        gaussian_log_prob)
@@ -270,8 +269,10 @@ def test_cusum_update_by_hand():
     # bound; slot 1's 5 and "new"'s 7 both move down by 5 - 1.5, where "all" moves them by 7 - 1.5
     recalls = params.replace(llr_clip=jnp.float32(1.5), clip_recalls=jnp.bool_(True))
     lk9, ln9 = jnp.array([-1.0, 4.0, 9.0]), jnp.float32(6.0)
+    np.testing.assert_allclose(cusum_statistics(W0, lk9, ln9, active, 0, True, recalls),
+                               [0.0, 2.5, 0.0, 4.0])  # 1 + (5 - 3.5), 0.5 + (7 - 3.5)
     W9, sw, tgt = cusum_update(W0, lk9, ln9, active, 0, True, recalls)
-    assert sw and tgt == 3  # "new": 0.5 + (7 - 3.5) > 3 (slot 1: 1 + 1.5)
+    assert sw and tgt == 3  # "new": 4 > 3
     W9a, sw, _ = cusum_update(W0, lk9, ln9, active, 0, True, params.replace(llr_clip=jnp.float32(1.5)))
     np.testing.assert_allclose(W9a, [0.0, 0.5, 0.0, 2.0])  # 1 + (5 - 5.5), 0.5 + (7 - 5.5)
     assert not sw

@@ -308,11 +308,12 @@ def cusum_statistics(W, loglik_known, loglik_new, active, z, gate_open,
     the largest finite float (+-inf).
     """
     k_max = active.shape[-1]
+    slot = jnp.arange(k_max + 1)
     ratio = jnp.nan_to_num(jnp.append(loglik_known, loglik_new) - loglik_known[z], nan=0.0)
-    ratio = ratio - jnp.where(jnp.arange(k_max + 1) == k_max, params.new_cost, params.recall_cost)
-    counts = jnp.append(active, True) & (jnp.arange(k_max + 1) != z)
+    ratio = ratio - jnp.where(slot == k_max, params.new_cost, params.recall_cost)
+    counts = jnp.append(active, True) & (slot != z)
     clip = params.llr_clip
-    free_new = params.clip_recalls & (jnp.arange(k_max + 1) == k_max)  # "new", when only recalls are bounded
+    free_new = params.clip_recalls & (slot == k_max)  # "new", when only recalls are bounded
     excess = jnp.maximum(0.0, jnp.max(jnp.where(counts & ~free_new, ratio, -jnp.inf)) - clip)
     upper = jnp.where(free_new, jnp.inf, clip)
     ratio = jnp.where(clip > 0, jnp.clip(ratio - excess, -clip, upper), ratio)
